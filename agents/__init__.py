@@ -1,0 +1,1 @@
+"""Robot agent: scan source -> odometry -> keyframes -> descriptors -> Zenoh publish."""

@@ -1,0 +1,1 @@
+"""Map server: ingest, descriptor database, loop verification, pose graph, MCAP log."""
