@@ -1,0 +1,1 @@
+"""Training PinNet: pair sets of overlapping scans, augmentation, losses and the loop."""

@@ -1,0 +1,51 @@
+"""Training pair sets: overlapping scans whose ground-truth transform really aligns them,
+stored compactly and reloaded exactly."""
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from pinnet.training.pairs import PairSet, PairSetConfig, simulated_pair_set
+from pinnet.training.splits import EVALUATION_SEEDS, TRAIN_SEEDS, VALIDATION_SEEDS, split_of
+
+
+@pytest.fixture(scope="module")
+def pair_set():
+    return simulated_pair_set([7], ["town"], ["vlp16"], PairSetConfig(pairs_per_scan=3), robots=2, frames=120,
+                              stride=10, progress=False)
+
+
+def test_pairs_join_nearby_scans_of_one_world_and_their_transform_aligns_them(pair_set):
+    assert len(pair_set) > 10
+    d = np.linalg.norm(pair_set.poses[pair_set.pairs[:, 0], :3, 3] - pair_set.poses[pair_set.pairs[:, 1], :3, 3], axis=1)
+    assert d.max() <= 10.0 + 1e-9
+    for q in range(0, len(pair_set), max(1, len(pair_set) // 5)):
+        src, tgt, T = pair_set.pair(q)
+        moved = src @ T[:3, :3].T + T[:3, 3]
+        near, _ = cKDTree(tgt).query(moved)
+        # the same transform off by 1.5 m sideways leaves the clouds clearly further apart
+        wrong, _ = cKDTree(tgt).query(moved + np.array([0.0, 1.5, 0.0]))
+        assert np.median(near) < 0.6 * np.median(wrong)
+
+
+def test_pair_set_round_trips_through_disk_and_rejects_a_corrupt_file(pair_set, tmp_path):
+    pair_set.save(tmp_path / "p.npz")
+    back = PairSet.load(tmp_path / "p.npz")
+    assert np.array_equal(back.points, pair_set.points) and np.array_equal(back.pairs, pair_set.pairs)
+    assert back.meta["worlds"][0]["seed"] == 7
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="not a PinNet pair set"):
+        PairSet.load(tmp_path / "bad.npz")
+
+
+def test_concatenated_sets_never_pair_scans_across_worlds(pair_set):
+    both = PairSet.concatenate([pair_set, pair_set])
+    assert both.num_scans == 2 * pair_set.num_scans and len(both) == 2 * len(pair_set)
+    assert np.all(both.world[both.pairs[:, 0]] == both.world[both.pairs[:, 1]])
+
+
+def test_training_validation_and_evaluation_seeds_are_disjoint():
+    assert not set(TRAIN_SEEDS) & set(VALIDATION_SEEDS)
+    assert not set(TRAIN_SEEDS) & set(EVALUATION_SEEDS)
+    assert not set(VALIDATION_SEEDS) & set(EVALUATION_SEEDS)
+    assert split_of(7) == "train" and split_of(150) == "validation" and split_of(250) == "evaluation"
