@@ -61,7 +61,7 @@ def _print_summary(summary: dict) -> None:
 def demo(
     out: Path = typer.Option(Path("demo_out"), "--out", help="Output folder."),
     world_seed: int = typer.Option(2024, "--world-seed", help="World seed of the demo world."),
-    frames: int = typer.Option(300, "--frames", help="Scans per robot."),
+    frames: int = typer.Option(600, "--frames", help="Scans per robot."),
 ) -> None:
     """The main job of `make demo`: simulate a 3-robot world and write the sequences, a top-down
     picture and a short summary. (The fleet replay joins it when the fleet service lands.)"""

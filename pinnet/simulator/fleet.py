@@ -73,7 +73,7 @@ def plan_fleet(world: World, cfg: SimulationConfig) -> dict[str, np.ndarray]:
     sensor = sensor_profile(cfg.sensor)
     drive = np.mean(world.style.robot_speed) * 0.85 * cfg.frames / sensor.rate_hz
     starts = _start_nodes(world, cfg.robots, _rng(cfg.world_seed, 1), drive)
-    shared: list[int] = []
+    shared: list[list[int]] = []
     out: dict[str, np.ndarray] = {}
     for k, name in enumerate(cfg.names()):
         rng = _rng(cfg.world_seed, 2, k)
@@ -94,7 +94,7 @@ def plan_fleet(world: World, cfg: SimulationConfig) -> dict[str, np.ndarray]:
         driven = s[-1]
         arc = np.r_[0.0, np.cumsum([world.roads.lengths[world.roads.edge_between(a, b)]
                                     for a, b in zip(route[:-1], route[1:])])]
-        shared += [n for n, a in zip(route, arc) if a <= driven]
+        shared.append([n for n, a in zip(route, arc) if a <= driven])
     return out
 
 
@@ -119,7 +119,11 @@ def simulate(cfg: SimulationConfig, out: Path, progress: bool = True) -> dict:
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=cfg.robots * cfg.frames, unit="scan", desc="simulating", dynamic_ncols=True)
+        import sys
+
+        # In a log file (not a terminal) a bar redrawn 10 times a second is just noise.
+        bar = tqdm(total=cfg.robots * cfg.frames, unit="scan", desc="simulating", dynamic_ncols=True,
+                   mininterval=0.2 if sys.stderr.isatty() else 10.0)
     scan_times, points, robots_meta = [], [], []
     for k, (name, poses) in enumerate(trajectories.items()):
         start = poses[0]

@@ -18,7 +18,7 @@ class StyleParams:
     layout: str                            # "grid" or "organic"
     grid_cols: int = 5
     grid_rows: int = 5
-    spacing: tuple[float, float] = (60.0, 100.0)
+    spacing: tuple[float, float] = (50.0, 95.0)
     jitter: float = 6.0
     bend: float = 0.12
     curved_fraction: float = 0.35

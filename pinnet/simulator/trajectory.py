@@ -14,13 +14,14 @@ JUNCTION_TRIM = 6.0      # the path leaves the lane this far before a junction a
 
 
 def plan_route(roads: RoadGraph, rng: np.random.Generator, start: int, length: float,
-               shared_nodes: list[int], loop_every: tuple[float, float] = (60.0, 160.0),
+               shared_routes: list[list[int]], loop_every: tuple[float, float] = (40.0, 140.0),
                min_back: float = 50.0) -> list[int]:
     """Junction sequence of about `length` metres. A random walk that prefers new streets,
     interrupted every `loop_every` metres by a shortest path back to a junction seen at least
     `min_back` metres ago (a loop closure) or, half the time when other robots have routes, to
-    one of their junctions (an inter-robot overlap). Dead ends force U-turns, which give
-    opposite-direction revisits."""
+    one of their junctions, then two streets along that robot's route, forwards or backwards
+    (an inter-robot overlap). Dead ends force U-turns, which give opposite-direction revisits."""
+    shared_nodes = sorted({n for r in shared_routes for n in r})
     route, arc = [start], [0.0]
     used: set[int] = set()
     total, since, next_loop = 0.0, 0.0, rng.uniform(*loop_every)
@@ -34,9 +35,12 @@ def plan_route(roads: RoadGraph, rng: np.random.Generator, start: int, length: f
         if since >= next_loop:
             own = [n for n, a in zip(route, arc) if a <= total - min_back]
             first = len(route) == 1
-            pool = shared_nodes if shared_nodes and (first or rng.random() < 0.5) else own
+            toward_other = bool(shared_nodes) and (first or rng.random() < 0.5)
+            pool = shared_nodes if toward_other else own
             cands = np.array(sorted(set(pool) - {cur}), dtype=int)
             path = _loop_path(roads, rng, cur, prev, cands)
+            if path and toward_other:
+                path += _follow_other_robot(shared_routes, path[-1], rng)
             if path:
                 for a, b in zip(path[:-1], path[1:]):
                     k = roads.edge_between(a, b)
@@ -57,6 +61,15 @@ def plan_route(roads: RoadGraph, rng: np.random.Generator, start: int, length: f
         route.append(nb)
         arc.append(total)
     return route
+
+
+def _follow_other_robot(routes: list[list[int]], node: int, rng: np.random.Generator, streets: int = 2) -> list[int]:
+    """The junctions after `node` on another robot's route, in its direction or against it."""
+    hits = [(r, k) for r in routes for k, n in enumerate(r) if n == node]
+    r, k = hits[int(rng.integers(len(hits)))]
+    step = 1 if rng.random() < 0.5 else -1
+    ahead = r[k + step::step][:streets] if step > 0 else r[max(k - streets, 0):k][::-1]
+    return ahead
 
 
 def _loop_path(roads: RoadGraph, rng: np.random.Generator, cur: int, prev: int, cands: np.ndarray) -> list[int]:

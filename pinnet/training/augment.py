@@ -1,0 +1,45 @@
+"""The paper's training augmentation (section IV-A): random yaw in +-180 deg, roll and pitch in
++-3 deg, translation up to +-2 / +-2 / +-1 m, 10 % of points dropped, N(0, 0.01) jitter."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    yaw_deg: float = 180.0
+    roll_pitch_deg: float = 3.0
+    translation: tuple[float, float, float] = (2.0, 2.0, 1.0)
+    dropout: float = 0.1
+    jitter_sigma: float = 0.01
+
+
+def random_rigid(rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
+    ang = np.deg2rad([rng.uniform(-cfg.yaw_deg, cfg.yaw_deg), rng.uniform(-cfg.roll_pitch_deg, cfg.roll_pitch_deg),
+                      rng.uniform(-cfg.roll_pitch_deg, cfg.roll_pitch_deg)])
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("ZYX", ang).as_matrix()
+    T[:3, 3] = rng.uniform(-1.0, 1.0, 3) * np.asarray(cfg.translation)
+    return T
+
+
+def augment_scan(points: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Returns the augmented points and the transform A applied (new = A @ old)."""
+    A = random_rigid(rng, cfg)
+    keep = rng.random(len(points)) >= cfg.dropout
+    p = points[keep, :3] @ A[:3, :3].T + A[:3, 3]
+    p = p + rng.normal(0.0, cfg.jitter_sigma, p.shape)
+    return p.astype(np.float32), A
+
+
+def augment_pair(src: np.ndarray, tgt: np.ndarray, T_tgt_src: np.ndarray, rng: np.random.Generator,
+                 cfg: AugmentConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Augment both scans independently and return the matching ground truth:
+    T' = A_t @ T @ inv(A_s)."""
+    s, A_s = augment_scan(src, rng, cfg)
+    t, A_t = augment_scan(tgt, rng, cfg)
+    return s, t, A_t @ T_tgt_src @ np.linalg.inv(A_s)
