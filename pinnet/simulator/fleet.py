@@ -117,13 +117,9 @@ def simulate(cfg: SimulationConfig, out: Path, progress: bool = True) -> dict:
 
     bar = None
     if progress:
-        from tqdm import tqdm
+        from pinnet.progress import progress_bar
 
-        import sys
-
-        # In a log file (not a terminal) a bar redrawn 10 times a second is just noise.
-        bar = tqdm(total=cfg.robots * cfg.frames, unit="scan", desc="simulating", dynamic_ncols=True,
-                   mininterval=0.2 if sys.stderr.isatty() else 10.0)
+        bar = progress_bar(cfg.robots * cfg.frames, "simulating", "scan")
     scan_times, points, robots_meta = [], [], []
     for k, (name, poses) in enumerate(trajectories.items()):
         start = poses[0]

@@ -146,9 +146,9 @@ def simulated_pair_set(world_seeds: list[int], styles: list[str], sensors: list[
     total = sum(robots * len(range(0, frames, stride)) for _ in jobs)
     bar = None
     if progress:
-        from tqdm import tqdm
+        from pinnet.progress import progress_bar
 
-        bar = tqdm(total=total, unit="scan", desc="casting pair scans")
+        bar = progress_bar(total, "casting pair scans", "scan")
     scans, poses, world = [], [], []
     for w, (seed, style, sensor_name) in enumerate(jobs):
         wld = World(seed, style)
