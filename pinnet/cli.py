@@ -74,6 +74,60 @@ def demo(
     print(f"  picture: {Path(out) / 'world.png'}   summary: {Path(out) / 'summary.json'}")
 
 
+@app.command("make-pairs", epilog="Example: pinnet make-pairs --split train --worlds 24 --out pairs/train.npz")
+def make_pairs(
+    out: Path = typer.Option(..., "--out", help="Pair-set file to write (.npz)."),
+    split: str = typer.Option("train", "--split", help="train (world seeds 0-99) or validation (100-199)."),
+    worlds: int = typer.Option(12, "--worlds", min=1, help="How many worlds of the split to use."),
+    first_seed: int = typer.Option(-1, "--first-seed", help="First world seed (default: the split's first)."),
+    styles: str = typer.Option("town,campus,industrial", "--styles", help="World styles, cycled over worlds."),
+    sensors: str = typer.Option("hdl64,os1-64,vlp16", "--sensors", help="Sensors, cycled over worlds."),
+    robots: int = typer.Option(2, "--robots", min=1),
+    frames: int = typer.Option(600, "--frames", min=2, help="Frames per robot (every --stride-th is kept)."),
+    stride: int = typer.Option(5, "--stride", min=1),
+) -> None:
+    """Cast pairs of overlapping scans with ground-truth transforms from simulated worlds
+    (compact int16 npz; ~60-100 KB per scan). Evaluation worlds (seeds 200-299) are refused."""
+    from pinnet.training.pairs import PairSetConfig, simulated_pair_set
+    from pinnet.training.splits import TRAIN_SEEDS, VALIDATION_SEEDS
+
+    seeds_of = {"train": TRAIN_SEEDS, "validation": VALIDATION_SEEDS}
+    if split not in seeds_of:
+        raise typer.BadParameter("--split must be train or validation: evaluation worlds are never trained on")
+    pool = seeds_of[split]
+    start = pool.start if first_seed < 0 else first_seed
+    seeds = list(range(start, start + worlds))
+    if not all(s in pool for s in seeds):
+        raise typer.BadParameter(f"seeds {seeds[0]}..{seeds[-1]} leave the {split} range {pool.start}..{pool.stop - 1}")
+    ps = simulated_pair_set(seeds, styles.split(","), sensors.split(","), PairSetConfig(), robots=robots,
+                            frames=frames, stride=stride)
+    ps.save(out)
+    print(f"wrote {out}: {ps.num_scans} scans, {len(ps)} pairs from worlds {seeds[0]}..{seeds[-1]} ({split})")
+
+
+@app.command(epilog="Example: pinnet train --pairs pairs/train.npz --val-pairs pairs/val.npz --out runs/cpu "
+                    "--steps 3000   (then, after an interruption: the same command with --resume)")
+def train(
+    pairs: list[Path] = typer.Option(..., "--pairs", help="Training pair sets (pinnet make-pairs)."),
+    out: Path = typer.Option(..., "--out", help="Run folder: checkpoint.pt, train_log.csv, pinnet.pt."),
+    val_pairs: list[Path] = typer.Option([], "--val-pairs", help="Validation pair sets."),
+    preset: str = typer.Option("cpu", "--preset", help="Network configuration: cpu or paper."),
+    steps: int = typer.Option(2000, "--steps", min=1, help="Total optimisation steps (one pair each)."),
+    lr: float = typer.Option(5e-5, "--lr", help="Adam learning rate (the paper's 5e-5)."),
+    seed: int = typer.Option(0, "--seed"),
+    threads: int = typer.Option(2, "--threads", min=1),
+    resume: bool = typer.Option(False, "--resume", help="Continue from OUT/checkpoint.pt."),
+) -> None:
+    """Train PinNet on pairs of overlapping scans with the paper's losses and augmentation.
+    Checkpoints every few minutes; --resume continues exactly where it stopped."""
+    from pinnet.training.trainer import TrainConfig, train as run
+
+    cfg = TrainConfig(pairs=[str(p) for p in pairs], val_pairs=[str(p) for p in val_pairs], out=str(out),
+                      preset=preset, steps=steps, lr=lr, seed=seed, threads=threads)
+    summary = run(cfg, resume=resume)
+    print(json.dumps(summary, indent=1, default=float))
+
+
 def main() -> None:
     try:
         app()

@@ -36,10 +36,18 @@ def augment_scan(points: np.ndarray, rng: np.random.Generator, cfg: AugmentConfi
     return p.astype(np.float32), A
 
 
+@dataclass
+class AugmentedPair:
+    source: np.ndarray
+    target: np.ndarray
+    T_target_source: np.ndarray
+    source_viewpoint: np.ndarray   # where each sensor now sits: normals are oriented towards it
+    target_viewpoint: np.ndarray
+
+
 def augment_pair(src: np.ndarray, tgt: np.ndarray, T_tgt_src: np.ndarray, rng: np.random.Generator,
-                 cfg: AugmentConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Augment both scans independently and return the matching ground truth:
-    T' = A_t @ T @ inv(A_s)."""
+                 cfg: AugmentConfig) -> AugmentedPair:
+    """Augment both scans independently; the ground truth becomes T' = A_t @ T @ inv(A_s)."""
     s, A_s = augment_scan(src, rng, cfg)
     t, A_t = augment_scan(tgt, rng, cfg)
-    return s, t, A_t @ T_tgt_src @ np.linalg.inv(A_s)
+    return AugmentedPair(s, t, A_t @ T_tgt_src @ np.linalg.inv(A_s), A_s[:3, 3].copy(), A_t[:3, 3].copy())

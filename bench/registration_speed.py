@@ -1,0 +1,273 @@
+"""Registration and verification: speed, the 100-trial real-pair check, and the comparison
+with the open3d FPFH + RANSAC + ICP peer baseline on simulated 64-beam loop pairs.
+
+    .venv/bin/python bench/registration_speed.py [--trials 100] [--seeds 150-155] [--pairs 5]
+
+1. Time per verification on precomputed inputs (descriptions and ``PreparedCloud`` s built
+   once per scan, as a map server holds them): matching (eq. 3 + correspondences), the
+   robust SVD, GICP with precomputed covariances, and the inlier ratio + chi^2. Medians over
+   repetitions, on the real 32-beam pair and on simulated HDL-64 loop pairs. Target <= 30 ms
+   for SVD + GICP.
+2. The real small_gicp pair, source rotated by a random yaw (0-360 deg) and shifted up to
+   5 m, ``--trials`` times: success = TE <= 0.10 m and RE <= 1 deg against the reference;
+   target >= 95 %.
+3. Simulated HDL-64 loop pairs within 5 m from validation worlds (``--seeds``, in 100-199),
+   ``--pairs`` per world: recall (RE < 5 deg and TE < 2 m), mean TE / RE over the
+   successful pairs (the paper's Table II convention), and time per pair including the
+   description of both scans, for this pipeline, its variants and the peer baseline.
+4. Verification rates on the same worlds' loop pairs and on wrong candidates (random pairs
+   > 30 m apart, and the most similar scan > 30 m away by d(P, Q)).
+
+Everything runs side by side in one process: on a shared 2-core machine compare ratios, not
+absolute times. A few minutes in all.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+# numpy's BLAS threads are fixed when it loads. On the shared 2-core machines a multi-threaded
+# OpenBLAS made the 1000 x 1000 descriptor matmul ~20x slower (20-30 ms against ~1.5 ms)
+# whenever the cores were oversubscribed, so the benchmark runs single-threaded BLAS like
+# a verification worker would; --blas-threads 0 keeps the library default.
+if __name__ == "__main__":
+    _n = next((a.split("=", 1)[1] for a in sys.argv if a.startswith("--blas-threads=")), "1")
+    if _n != "0":
+        for _var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):   # numpy's BLAS only, not open3d's OpenMP
+            os.environ.setdefault(_var, _n)
+
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable without installing
+
+from pinnet.datasets import load_scan  # noqa: E402
+from pinnet.describers import FPFHDescriber, fpfh_ransac_icp  # noqa: E402
+from pinnet.evaluation import registration_errors  # noqa: E402
+from pinnet.registration import (  # noqa: E402
+    RegistrationConfig,
+    RobustConfig,
+    VerificationConfig,
+    coarse_align,
+    gicp_refine,
+    inlier_ratio,
+    match_descriptors,
+    prepare_cloud,
+    refine,
+    register,
+    robust_fit,
+    se3_exp,
+    verify,
+)
+from pinnet.registration.simulated import simulated_pairs  # noqa: E402
+from pinnet.registration.tuning import STYLES, collect_world, rates, stack_records  # noqa: E402
+
+PAIR_DIR = Path(__file__).resolve().parents[1] / "tests" / "data" / "small_gicp_pair"
+
+
+def median_ms(fn, reps: int) -> float:
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return 1e3 * statistics.median(ts)
+
+
+def moved(scan: np.ndarray, A: np.ndarray) -> np.ndarray:
+    out = scan.copy()
+    out[:, :3] = scan[:, :3] @ A[:3, :3].T + A[:3, 3]
+    return out
+
+
+def random_offset(rng: np.random.Generator, max_shift: float = 5.0) -> np.ndarray:
+    direction = rng.normal(size=3) * [1.0, 1.0, 0.1]
+    t = direction / np.linalg.norm(direction) * rng.uniform(0.0, max_shift)
+    return se3_exp(np.r_[0.0, 0.0, rng.uniform(0.0, 2.0 * np.pi), t])
+
+
+def time_steps(src_desc, tgt_desc, src_cloud, tgt_cloud, cfg: RegistrationConfig, reps: int) -> dict[str, float]:
+    m = match_descriptors(src_desc.descriptors, tgt_desc.descriptors, cfg.s, cfg.match_mode)
+    P = src_desc.keypoints[m.source_idx].astype(np.float64)
+    Q = tgt_desc.keypoints[m.target_idx].astype(np.float64)
+    c = coarse_align(src_desc, tgt_desc, cfg)
+    g = gicp_refine(src_cloud, tgt_cloud, c.T, cfg.gicp)
+    return {
+        "matching": median_ms(lambda: match_descriptors(src_desc.descriptors, tgt_desc.descriptors, cfg.s,
+                                                        cfg.match_mode), reps),
+        "robust SVD": median_ms(lambda: robust_fit(P, Q, cfg.robust), reps),
+        "GICP": median_ms(lambda: gicp_refine(src_cloud, tgt_cloud, c.T, cfg.gicp), reps),
+        "inlier ratio": median_ms(lambda: inlier_ratio(src_cloud, tgt_cloud, g.T, cfg.inlier_radius), reps),
+        "register (all)": median_ms(lambda: refine(coarse_align(src_desc, tgt_desc, cfg), src_cloud, tgt_cloud, cfg),
+                                    reps),
+        "source points": len(src_cloud),
+    }
+
+
+def section_speed(real, sim_pairs, describer, cfg, reps: int) -> None:
+    print("\n## 1. Time per verification (precomputed descriptions and clouds), ms, median\n")
+    rows = []
+    src, tgt, _ = real
+    rows.append(("real 32-beam pair", time_steps(describer.describe(src), describer.describe(tgt),
+                                                 prepare_cloud(src, cfg.gicp.voxel), prepare_cloud(tgt, cfg.gicp.voxel),
+                                                 cfg, reps)))
+    sims = []
+    for p in sim_pairs[:4]:
+        sims.append(time_steps(describer.describe(p.source), describer.describe(p.target),
+                               prepare_cloud(p.source, cfg.gicp.voxel), prepare_cloud(p.target, cfg.gicp.voxel),
+                               cfg, reps))
+    rows.append((f"sim HDL-64 loop pairs ({len(sims)})", {k: statistics.median(s[k] for s in sims) for k in sims[0]}))
+    p = sim_pairs[0]
+    per_scan = {
+        "FPFH describe": median_ms(lambda: describer.describe(p.source), max(2, reps // 3)),
+        "prepare_cloud": median_ms(lambda: prepare_cloud(p.source, cfg.gicp.voxel), max(2, reps // 3)),
+    }
+    keys = ["matching", "robust SVD", "GICP", "inlier ratio", "register (all)"]
+    print("| data | voxels (source) | " + " | ".join(keys) + " | SVD + GICP |")
+    print("|---|---|" + "---|" * (len(keys) + 1))
+    for name, r in rows:
+        print(f"| {name} | {r['source points']:.0f} | " + " | ".join(f"{r[k]:.1f}" for k in keys)
+              + f" | **{r['robust SVD'] + r['GICP']:.1f}** |")
+    print(f"\nOnce per scan (HDL-64 sim): FPFH describe {per_scan['FPFH describe']:.0f} ms, "
+          f"prepare_cloud {per_scan['prepare_cloud']:.0f} ms. GICP threads: {cfg.gicp.num_threads}.")
+
+
+def section_real_trials(real, describer, cfg, trials: int) -> None:
+    src, tgt, T_ref = real
+    tgt_desc, tgt_cloud = describer.describe(tgt), prepare_cloud(tgt, cfg.gicp.voxel)
+    rng = np.random.default_rng(2024)
+    res, acc, ts = [], [], []
+    for _ in range(trials):
+        A = random_offset(rng)
+        s = moved(src, A)
+        t = time.perf_counter()
+        r = register(describer.describe(s), tgt_desc, prepare_cloud(s, cfg.gicp.voxel), tgt_cloud, cfg)
+        ts.append(time.perf_counter() - t)
+        re, te = registration_errors(r.T, T_ref @ np.linalg.inv(A))
+        res.append((re[0], te[0]))
+        acc.append(verify(r).accepted)
+    re, te = np.array(res).T
+    ok = (te <= 0.10) & (re <= 1.0)
+    print(f"\n## 2. Real pair, random yaw 0-360 deg + shift <= 5 m, {trials} trials\n")
+    print("| success (TE <= 0.10 m, RE <= 1 deg) | median TE [m] | max TE [m] | median RE [deg] | max RE [deg] "
+          "| accepted by verification | time per trial (describe + prepare source + register) |")
+    print("|---|---|---|---|---|---|---|")
+    print(f"| **{ok.mean():.0%}** ({ok.sum()}/{trials}) | {np.median(te):.3f} | {te.max():.3f} | {np.median(re):.3f} "
+          f"| {re.max():.3f} | {np.mean(acc):.0%} | {1e3 * np.median(ts):.0f} ms |")
+
+
+def section_compare(sim_pairs, describer, cfg) -> None:
+    methods = {
+        "FPFH + mutual + clique + GICP (default)": cfg,
+        "FPFH + mutual + RANSAC + GICP": replace(cfg, robust=RobustConfig(method="ransac")),
+        "FPFH + top-s + SVD + GICP (paper's plain pipeline)": RegistrationConfig.paper(),
+    }
+    gts = np.array([p.T_gt for p in sim_pairs])
+    print(f"\n## 3. Simulated HDL-64 loop pairs within 5 m ({len(sim_pairs)} pairs, validation worlds)\n")
+    print("| method | recall (RE < 5 deg, TE < 2 m) | mean TE [m] | mean RE [deg] | time per pair [ms] "
+          "| of which registration [ms] |")
+    print("|---|---|---|---|---|---|")
+
+    def row(name, Ts, total, reg):
+        re, te = registration_errors(np.array(Ts), gts)
+        ok = (re < 5.0) & (te < 2.0)
+        mte = te[ok].mean() if ok.any() else float("nan")
+        mre = re[ok].mean() if ok.any() else float("nan")
+        reg_ms = f"{1e3 * np.median(reg):.0f}" if reg else "-"
+        print(f"| {name} | {ok.mean():.1%} | {mte:.3f} | {mre:.3f} | {1e3 * np.median(total):.0f} | {reg_ms} |",
+              flush=True)
+
+    for name, c in methods.items():
+        Ts, total, reg = [], [], []
+        for p in sim_pairs:
+            t0 = time.perf_counter()
+            a, b = describer.describe(p.source), describer.describe(p.target)
+            ca, cb = prepare_cloud(p.source, c.gicp.voxel), prepare_cloud(p.target, c.gicp.voxel)
+            t1 = time.perf_counter()
+            Ts.append(register(a, b, ca, cb, c).T)
+            t2 = time.perf_counter()
+            total.append(t2 - t0)
+            reg.append(t2 - t1)
+        row(name, Ts, total, reg)
+    Ts, total, coarse = [], [], []
+    for p in sim_pairs:
+        t0 = time.perf_counter()
+        r = fpfh_ransac_icp(p.source, p.target)
+        total.append(time.perf_counter() - t0)
+        Ts.append(r.T)
+        coarse.append(r.T_ransac)
+    row("open3d FPFH + RANSAC + ICP (peer baseline)", Ts, total, [])
+    re, te = registration_errors(np.array(coarse), gts)
+    print(f"\n(before ICP, the baseline's RANSAC alone: recall {np.mean((re < 5) & (te < 2)):.1%}, "
+          f"median TE {np.median(te):.3f} m, median RE {np.median(re):.3f} deg)")
+
+
+def section_verification(seeds: list[int], describer, cfg, pairs_per_world: int) -> None:
+    recs = []
+    for s in seeds:
+        recs += collect_world(s, describer, cfg, true_pairs=pairs_per_world, far_pairs=pairs_per_world,
+                              hard_pairs=pairs_per_world)
+    r = rates(stack_records(recs), cfg.calibration, VerificationConfig())
+    print(f"\n## 4. Verification with the default thresholds (worlds {_span(seeds)})\n")
+    print("| loop pairs | accepted | wrong candidates | rejected | of which hard (nearest by d(P,Q)) rejected "
+          "| accepted with a wrong pose |")
+    print("|---|---|---|---|---|---|")
+    print(f"| {r['loops']} | {r['loop_accept']:.1%} | {r['wrong']} | {r['wrong_reject']:.1%} | "
+          f"{r['hard_reject']:.1%} | {r['accepted_wrong_pose']} |")
+
+
+def _span(seeds: list[int]) -> str:
+    if seeds == list(range(min(seeds), max(seeds) + 1)):
+        return f"{min(seeds)}-{max(seeds)}"
+    return ",".join(map(str, seeds))
+
+
+def _seeds(text: str) -> list[int]:
+    out = []
+    for part in text.split(","):
+        a, _, b = part.partition("-")
+        out += list(range(int(a), int(b or a) + 1))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--trials", type=int, default=100)
+    ap.add_argument("--seeds", default="150-155", help="simulated validation worlds (100-199)")
+    ap.add_argument("--pairs", type=int, default=5, help="loop pairs per world")
+    ap.add_argument("--reps", type=int, default=15)
+    ap.add_argument("--skip-verification", action="store_true")
+    ap.add_argument("--blas-threads", default="1",
+                    help="numpy BLAS threads (0: library default); pass as --blas-threads=N")
+    ap.add_argument("--eval-seeds", default="", help="also report verification on held-out worlds (200-299); "
+                    "evaluation only, never tuned on")
+    args = ap.parse_args()
+    seeds = _seeds(args.seeds)
+    describer = FPFHDescriber()
+    cfg = RegistrationConfig()
+    t_start = time.perf_counter()
+    real = (load_scan(PAIR_DIR / "source.ply"), load_scan(PAIR_DIR / "target.ply"),
+            np.loadtxt(PAIR_DIR / "T_target_source.txt"))
+    sim = []
+    for s in seeds:
+        sim += [p for p in simulated_pairs(s, sensor="hdl64", style=STYLES[s % 3], true_pairs=args.pairs,
+                                           false_pairs=0) if p.is_loop]
+    print(f"# Registration benchmark ({len(sim)} simulated loop pairs from worlds {args.seeds}; "
+          f"real pair {PAIR_DIR.name})")
+    section_speed(real, sim, describer, cfg, args.reps)
+    section_real_trials(real, describer, cfg, args.trials)
+    section_compare(sim, describer, cfg)
+    if not args.skip_verification:
+        section_verification(seeds, describer, cfg, args.pairs)
+        if args.eval_seeds:
+            section_verification(_seeds(args.eval_seeds), describer, cfg, args.pairs)
+    print(f"\n(total {time.perf_counter() - t_start:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,55 @@
+"""Loop-closure registration and verification (paper, section III-D).
+
+Pipeline, one module per step:
+
+* ``matching``     -- D_ij = ||f_i - g_j||, the inter-scan distance d(P, Q) (eq. 3) and its s
+                      correspondences;
+* ``kabsch``       -- SVD alignment of corresponding points (weighted, batched) and its covariance;
+* ``robust``       -- optional outlier-robust step before the SVD (RANSAC or a TEASER-style
+                      consistency clique; ``"none"`` is the paper's plain SVD);
+* ``gicp``         -- ``PreparedCloud`` (downsampled scan + covariances + k-d tree, built once)
+                      and small-gicp refinement;
+* ``information``  -- calibrated uncertainty of the SVD and GICP poses;
+* ``pipeline``     -- ``register``: all of the above -> ``RegistrationResult``;
+* ``verification`` -- accept/reject on inlier ratio and the GICP error (chi^2);
+* ``se3``          -- Exp/Log in small-gicp / gtsam ``Pose3`` coordinates;
+* ``simulated``    -- ground-truth scan pairs from the LiDAR simulator;
+* ``tuning``       -- how the calibration and thresholds were fitted (validation worlds).
+
+Importing this package imports numpy and small-gicp only (open3d and the simulator are
+imported by the functions that need them).
+"""
+
+from pinnet.registration.gicp import GicpConfig, GicpResult, PreparedCloud, gicp_refine, inlier_ratio, prepare_cloud
+from pinnet.registration.information import DEFAULT_CALIBRATION, REAL_SENSOR_CALIBRATION, InformationCalibration
+from pinnet.registration.kabsch import kabsch, kabsch_batch, kabsch_covariance
+from pinnet.registration.matching import (
+    DEFAULT_S,
+    MATCH_MODES,
+    Matches,
+    MatchMode,
+    descriptor_distances,
+    inter_scan_distance,
+    match_descriptors,
+)
+from pinnet.registration.pipeline import (
+    CoarseAlignment,
+    RegistrationConfig,
+    coarse_align,
+    coarse_from_matches,
+    refine,
+    register,
+)
+from pinnet.registration.results import RegistrationResult
+from pinnet.registration.robust import RobustConfig, RobustFit, RobustMethod, clique_fit, ransac, robust_fit
+from pinnet.registration.se3 import mahalanobis_sq, se3_exp, se3_log
+from pinnet.registration.verification import Verdict, VerificationConfig, verify
+
+__all__ = [
+    "CoarseAlignment", "DEFAULT_CALIBRATION", "DEFAULT_S", "GicpConfig", "GicpResult", "InformationCalibration",
+    "MATCH_MODES", "MatchMode", "Matches", "PreparedCloud", "REAL_SENSOR_CALIBRATION", "RegistrationConfig",
+    "RegistrationResult", "RobustConfig", "RobustFit", "RobustMethod", "Verdict", "VerificationConfig",
+    "clique_fit", "coarse_align", "coarse_from_matches", "descriptor_distances", "gicp_refine", "inlier_ratio",
+    "inter_scan_distance", "kabsch", "kabsch_batch", "kabsch_covariance", "mahalanobis_sq", "match_descriptors",
+    "prepare_cloud", "ransac", "refine", "register", "robust_fit", "se3_exp", "se3_log", "verify",
+]

@@ -1,0 +1,90 @@
+"""The loop-closure registration of the paper (section III-D), one candidate pair at a time:
+
+descriptor correspondences (eq. 3's s pairs) -> SVD, optionally behind a robust step ->
+GICP on the prepared dense clouds -> the inputs of verification (inlier ratio, the chi^2 of
+the GICP correction) and a calibrated information matrix.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pinnet.description import Description
+
+from .gicp import GicpConfig, PreparedCloud, gicp_refine, inlier_ratio
+from .information import DEFAULT_CALIBRATION, InformationCalibration
+from .matching import DEFAULT_S, Matches, MatchMode, match_descriptors
+from .results import RegistrationResult
+from .robust import RobustConfig, RobustFit, robust_fit
+from .se3 import invert, se3_log
+
+
+@dataclass(frozen=True)
+class RegistrationConfig:
+    s: int = DEFAULT_S                         # correspondences (the paper's s = 256)
+    match_mode: MatchMode = "mutual"           # the paper's is "topk"; see matching.py
+    robust: RobustConfig = field(default_factory=RobustConfig)   # method="none": the paper's plain SVD
+    gicp: GicpConfig = field(default_factory=GicpConfig)
+    inlier_radius: float = 0.5                 # m, for RegistrationResult.inlier_ratio
+    calibration: InformationCalibration = DEFAULT_CALIBRATION
+
+    @classmethod
+    def paper(cls) -> "RegistrationConfig":
+        """The paper's plain pipeline: top-s pairs, SVD on all of them, GICP."""
+        return cls(match_mode="topk", robust=RobustConfig(method="none"))
+
+
+@dataclass(frozen=True)
+class CoarseAlignment:
+    T: np.ndarray            # (4, 4) target-from-source from the SVD (+ robust step)
+    matches: Matches
+    fit: RobustFit
+    covariance: np.ndarray   # (6, 6) calibrated covariance of T
+
+
+def coarse_align(source: Description, target: Description,
+                 config: RegistrationConfig = RegistrationConfig()) -> CoarseAlignment:
+    """Correspondences from descriptors, then SVD (+ the configured robust step)."""
+    m = match_descriptors(source.descriptors, target.descriptors, config.s, config.match_mode)
+    return coarse_from_matches(source, target, m, config)
+
+
+def coarse_from_matches(source: Description, target: Description, m: Matches,
+                        config: RegistrationConfig = RegistrationConfig()) -> CoarseAlignment:
+    """SVD (+ robust step) on given correspondences, e.g. the top-s pairs a retrieval stage
+    already computed with eq. (3) (``pinnet.retrieval``), so they are not matched twice."""
+    P = source.keypoints[m.source_idx].astype(np.float64)
+    Q = target.keypoints[m.target_idx].astype(np.float64)
+    fit = robust_fit(P, Q, config.robust)
+    cov = config.calibration.coarse_covariance(fit.T, P[fit.inliers], Q[fit.inliers])
+    return CoarseAlignment(fit.T, m, fit, cov)
+
+
+def refine(coarse: CoarseAlignment, source_cloud: PreparedCloud, target_cloud: PreparedCloud,
+           config: RegistrationConfig = RegistrationConfig()) -> RegistrationResult:
+    """GICP from the coarse pose, then the verification inputs and the calibrated information."""
+    g = gicp_refine(source_cloud, target_cloud, coarse.T, config.gicp)
+    info = config.calibration.gicp_information(g)
+    # The GICP correction d measures the coarse pose's error; its covariance is the sum of
+    # both estimates' (independent) covariances.
+    S = coarse.covariance + np.linalg.inv(info)
+    d = se3_log(invert(coarse.T) @ g.T)
+    chi2 = float(d @ np.linalg.solve(S, d))
+    return RegistrationResult(
+        T=g.T, T_coarse=coarse.T,
+        inlier_ratio=inlier_ratio(source_cloud, target_cloud, g.T, config.inlier_radius, True, config.gicp.num_threads),
+        inlier_ratio_all=inlier_ratio(source_cloud, target_cloud, g.T, config.inlier_radius, False,
+                                      config.gicp.num_threads),
+        gicp_error=chi2, num_gicp_inliers=g.num_inliers, information=info, gicp_hessian=g.H,
+        coarse_covariance=coarse.covariance,
+        gicp_cost=g.error, descriptor_distance=coarse.matches.distance,
+        num_correspondences=len(coarse.matches), num_correspondence_inliers=coarse.fit.num_inliers,
+        coarse_ok=coarse.fit.ok, converged=g.converged, num_source_points=len(source_cloud))
+
+
+def register(source: Description, target: Description, source_cloud: PreparedCloud, target_cloud: PreparedCloud,
+             config: RegistrationConfig = RegistrationConfig()) -> RegistrationResult:
+    """Register a candidate pair: ``T`` maps source points into the target frame."""
+    return refine(coarse_align(source, target, config), source_cloud, target_cloud, config)

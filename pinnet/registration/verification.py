@@ -1,0 +1,89 @@
+"""Outlier rejection for loop-closure candidates (paper, section III-D).
+
+A registered candidate is rejected when
+
+* the post-alignment inlier ratio (``RegistrationResult.inlier_ratio``: the fraction of the
+  source's downsampled *structure* voxels -- surfaces that are not horizontal -- with a target
+  voxel within ``RegistrationConfig.inlier_radius`` = 0.5 m after the GICP pose) is below
+  ``min_inlier_ratio``. The ground is left out because any levelled alignment matches it
+  (``gicp.HORIZONTAL_NORMAL_Z`` has the measurements), OR
+* the GICP error -- the Mahalanobis distance of the GICP refinement from the SVD pose,
+  ``chi^2 = d^T S^-1 d`` with ``d = Log(T_svd^-1 T_gicp)`` and ``S`` the calibrated covariance
+  of that difference (coarse + GICP covariances, ``information.py``) -- is above
+  ``max_gicp_error``, OR
+* the robust step kept fewer than ``min_correspondence_inliers`` mutually consistent
+  correspondences, or could not fit at all (``coarse_ok``). Without a robust step (the
+  paper's plain pipeline) every correspondence counts, so this check passes.
+
+How the thresholds were chosen is in :data:`VerificationConfig`'s docstring.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .results import RegistrationResult
+
+
+@dataclass(frozen=True)
+class VerificationConfig:
+    """Acceptance thresholds for a registered loop-closure candidate.
+
+    Chosen on simulated validation worlds 100-139 (``python -m pinnet.registration.tuning``;
+    HDL-64, FPFH describer, default ``RegistrationConfig``; 539 loop pairs < 5 m apart, 760
+    wrong candidates: 400 random pairs > 30 m apart and 360 "hard" ones, the scan > 30 m away
+    nearest in d(P, Q)), one rule per threshold (``tuning.choose_thresholds``):
+
+    * ``min_inlier_ratio = 0.46``: the middle of the gap between the highest structure
+      inlier ratio of any wrongly posed registration (0.425) and the lowest of a correctly
+      registered loop (0.495).
+    * ``max_gicp_error = 290``: just above the largest chi^2 of a correctly registered loop
+      (288). On the validation worlds this gate separated nothing -- a wrong coarse pose
+      stays wrong through GICP with a small correction, and the loops' chi^2 (median 5,
+      p99 126) overlaps the wrong candidates' -- so it is set to fire only on corrections
+      larger than any a correct registration made (GICP sliding off, real-data failures).
+    * ``min_correspondence_inliers = 8``: the count that, with the two above, rejects the
+      most wrong candidates while keeping >= 95 % of the loops (loops: p1 7, p5 12; wrong
+      candidates: p90 9). It is the robust step's clique size, so without a robust step
+      (the paper's pipeline) the check always passes.
+
+    Rates on the tuning worlds 100-139: 96.3 % of loop pairs accepted (98.1 % of the 529
+    correctly registered ones; the other 10 -- 8 of them opposite-direction passes, 5 came
+    out flipped by ~180 deg on a symmetric street -- all rejected); 99.87 % of the wrong
+    candidates rejected (759/760; the accepted one is 32 m apart and registered correctly),
+    100 % of the hard ones; 0 wrong poses accepted. On worlds 140-159 (not used for
+    choosing): 97.3 % of 225 loops accepted, 100 % of 350 wrong candidates rejected, 0 wrong
+    poses accepted.
+    """
+
+    min_inlier_ratio: float = 0.46
+    max_gicp_error: float = 290.0
+    min_correspondence_inliers: int = 8
+
+
+@dataclass(frozen=True)
+class Verdict:
+    accepted: bool
+    inlier_ratio_ok: bool
+    gicp_error_ok: bool
+    coarse_ok: bool
+
+    @property
+    def reasons(self) -> tuple[str, ...]:
+        """Why the candidate was rejected (empty when accepted)."""
+        out = []
+        if not self.inlier_ratio_ok:
+            out.append("inlier ratio below threshold")
+        if not self.gicp_error_ok:
+            out.append("GICP error above threshold")
+        if not self.coarse_ok:
+            out.append("too few consistent correspondences")
+        return tuple(out)
+
+
+def verify(result: RegistrationResult, config: VerificationConfig = VerificationConfig()) -> Verdict:
+    """Accept or reject one registration (see the module docstring)."""
+    inl = result.inlier_ratio >= config.min_inlier_ratio
+    chi = result.gicp_error <= config.max_gicp_error       # NaN compares False: rejected
+    coarse = result.coarse_ok and result.num_correspondence_inliers >= config.min_correspondence_inliers
+    return Verdict(bool(inl and chi and coarse), bool(inl), bool(chi), bool(coarse))

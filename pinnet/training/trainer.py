@@ -1,0 +1,184 @@
+"""`pinnet train`: contrastive training of PinNet on pairs of overlapping scans.
+
+One pair per step (two forward passes, the paper's three losses), the paper's augmentation,
+Adam with step decay, a time-based checkpoint (a session can end at any moment) and
+`--resume` that continues exactly where the checkpoint left off. Progress goes to a bar and
+to `train_log.csv` (one row per logged step) and `train_summary.json`.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .augment import AugmentConfig, augment_pair
+from .checkpoint import load_checkpoint, save_checkpoint
+from .pairs import PairSet
+
+
+@dataclass
+class TrainConfig:
+    pairs: list[str]
+    out: str
+    val_pairs: list[str] = field(default_factory=list)
+    preset: str = "cpu"
+    steps: int = 2000
+    lr: float = 5e-5                 # the paper's Adam learning rate
+    lr_decay: float = 0.5            # multiply the rate by this ...
+    lr_decay_every: int = 2000       # ... every this many steps
+    grad_clip: float = 10.0
+    seed: int = 0
+    threads: int = 2
+    log_every: int = 10
+    val_every: int = 250
+    val_size: int = 24               # validation pairs per evaluation (fixed subset)
+    checkpoint_every_s: float = 180.0
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+
+
+LOG_FIELDS = ["step", "elapsed_s", "lr", "loss", "circle", "transform", "chamfer", "num_positives",
+              "rotation_error_deg", "translation_error_m", "val_loss", "val_corr_inliers"]
+LOGGED_TERMS = LOG_FIELDS[4:10]
+
+
+def _model_and_loss(preset: str, seed: int):
+    from pinnet.model import PinNet, PinNetConfig
+    from pinnet.training.losses import LossConfig, pinnet_loss
+
+    model = PinNet.from_config(PinNetConfig.preset(preset), seed=seed)
+    loss_cfg = LossConfig()
+    return model, (lambda a, b, T: pinnet_loss(a, b, T, loss_cfg))
+
+
+def _forward_pair(model, pair, generator=None):
+    a = model(torch.from_numpy(pair.source), viewpoint=torch.from_numpy(pair.source_viewpoint).float(),
+              generator=generator)
+    b = model(torch.from_numpy(pair.target), viewpoint=torch.from_numpy(pair.target_viewpoint).float(),
+              generator=generator)
+    return a, b
+
+
+def correspondence_inlier_ratio(out_src, out_tgt, T: np.ndarray, s: int = 256, radius: float = 1.0) -> float:
+    """Of the s most similar keypoint pairs (the paper's correspondences), the fraction that
+    land within `radius` of each other under the true transform: the quantity SVD needs."""
+    d = torch.cdist(out_src.descriptors, out_tgt.descriptors)
+    s = min(s, d.numel())
+    flat = torch.topk(d.flatten(), s, largest=False).indices
+    i, j = flat // d.shape[1], flat % d.shape[1]
+    Tt = torch.as_tensor(T, dtype=out_src.keypoints.dtype)
+    moved = out_src.keypoints[i] @ Tt[:3, :3].T + Tt[:3, 3]
+    return float((torch.linalg.norm(moved - out_tgt.keypoints[j], dim=1) < radius).float().mean())
+
+
+def _validate(model, loss_fn, val: PairSet, cfg: TrainConfig) -> tuple[float, float]:
+    rng = np.random.default_rng(12345)  # the same pairs and augmentations every time
+    idx = rng.choice(len(val), size=min(cfg.val_size, len(val)), replace=False)
+    losses, inl = [], []
+    model.eval()
+    with torch.no_grad():
+        for q in idx:
+            pair = augment_pair(*val.pair(int(q)), rng, cfg.augment)
+            a, b = _forward_pair(model, pair)
+            losses.append(float(loss_fn(a, b, torch.from_numpy(pair.T_target_source).float())["total"]))
+            inl.append(correspondence_inlier_ratio(a, b, pair.T_target_source))
+    model.train()
+    return float(np.mean(losses)), float(np.mean(inl))
+
+
+def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict:
+    torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out / "checkpoint.pt"
+    train_set = PairSet.concatenate([PairSet.load(Path(p)) for p in cfg.pairs])
+    val_set = PairSet.concatenate([PairSet.load(Path(p)) for p in cfg.val_pairs]) if cfg.val_pairs else None
+    if len(train_set) == 0:
+        raise ValueError("the training pair sets hold no pairs")
+
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    model, loss_fn = _model_and_loss(cfg.preset, cfg.seed)
+    model.train()
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.lr_decay_every, gamma=cfg.lr_decay)
+    step, elapsed0 = 0, 0.0
+    if resume:
+        if not ckpt_path.is_file():
+            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
+        step, extra = load_checkpoint(ckpt_path, model=model, optimizer=opt, scheduler=sched, rng=rng)
+        elapsed0 = float(extra.get("elapsed_s", 0.0))
+    (out / "train_config.json").write_text(json.dumps(asdict(cfg), indent=1, default=str))
+
+    log_path = out / "train_log.csv"
+    new_log = not log_path.is_file() or not resume
+    log_file = log_path.open("w" if new_log else "a", newline="")
+    log = csv.DictWriter(log_file, fieldnames=LOG_FIELDS)
+    if new_log:
+        log.writeheader()
+    bar = None
+    if progress:
+        from pinnet.progress import progress_bar
+
+        bar = progress_bar(cfg.steps, "training", "step", initial=step)
+    t0, last_ckpt = time.perf_counter(), time.perf_counter()
+    running: dict[str, list[float]] = {}
+    last_row: dict = {}
+
+    def elapsed() -> float:
+        return elapsed0 + time.perf_counter() - t0
+
+    def checkpoint() -> None:
+        save_checkpoint(ckpt_path, model=model, optimizer=opt, scheduler=sched, step=step, rng=rng,
+                        extra={"elapsed_s": elapsed(), "config": asdict(cfg)})
+
+    try:
+        while step < cfg.steps:
+            q = int(rng.integers(len(train_set)))
+            pair = augment_pair(*train_set.pair(q), rng, cfg.augment)
+            # the random dilation draws from a generator seeded by our numpy stream, so a
+            # resumed run repeats exactly what an uninterrupted one would have done
+            gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
+            a, b = _forward_pair(model, pair, gen)
+            terms = loss_fn(a, b, torch.from_numpy(pair.T_target_source).float())
+            opt.zero_grad(set_to_none=True)
+            terms["total"].backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            sched.step()
+            step += 1
+            for k, v in terms.items():
+                running.setdefault(k, []).append(float(v.detach()))
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loss=f"{float(terms['total']):.3f}")
+            if step % cfg.log_every == 0 or step == cfg.steps:
+                row = {"step": step, "elapsed_s": round(elapsed(), 1), "lr": sched.get_last_lr()[0],
+                       "loss": np.mean(running.get("total", [np.nan]))}
+                for k in LOGGED_TERMS:
+                    row[k] = np.mean(running[k]) if k in running else ""
+                if val_set is not None and (step % cfg.val_every == 0 or step == cfg.steps):
+                    row["val_loss"], row["val_corr_inliers"] = _validate(model, loss_fn, val_set, cfg)
+                log.writerow(row)
+                log_file.flush()
+                running.clear()
+                last_row = row
+            if time.perf_counter() - last_ckpt > cfg.checkpoint_every_s:
+                checkpoint()
+                last_ckpt = time.perf_counter()
+    finally:
+        if bar is not None:
+            bar.close()
+        log_file.close()
+        checkpoint()  # also on Ctrl-C: nothing trained is lost
+    model.save(out / "pinnet.pt")
+    summary = {"steps": step, "wall_s": round(elapsed(), 1), "final": last_row,
+               "weights": str(out / "pinnet.pt"), "pairs": len(train_set),
+               "val_pairs": len(val_set) if val_set is not None else 0}
+    (out / "train_summary.json").write_text(json.dumps(summary, indent=1, default=float))
+    return summary

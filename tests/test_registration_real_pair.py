@@ -1,0 +1,41 @@
+"""The whole pipeline on the real 32-beam small_gicp pair, source rotated by a random yaw
+(0-360 deg) and shifted up to 5 m: FPFH -> SVD (+ consistency clique) -> GICP lands within
+0.10 m / 1 deg of the reference. A few trials here; the 100-trial check is in
+bench/registration_speed.py."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pinnet.datasets import load_scan
+from pinnet.describers import FPFHDescriber
+from pinnet.evaluation import registration_errors
+from pinnet.registration import prepare_cloud, register, se3_exp, verify
+
+
+def random_offset(rng: np.random.Generator, max_shift: float = 5.0) -> np.ndarray:
+    """A random yaw in [0, 360) deg and a horizontal-ish shift of up to max_shift metres."""
+    direction = rng.normal(size=3) * [1.0, 1.0, 0.1]
+    t = direction / np.linalg.norm(direction) * rng.uniform(0.0, max_shift)
+    return se3_exp(np.r_[0.0, 0.0, rng.uniform(0.0, 2.0 * np.pi), t])
+
+
+@pytest.fixture(scope="module")
+def pair(small_gicp_pair_dir):
+    d = small_gicp_pair_dir
+    src, tgt = load_scan(d / "source.ply"), load_scan(d / "target.ply")
+    describer = FPFHDescriber()
+    return src, describer.describe(tgt), prepare_cloud(tgt), np.loadtxt(d / "T_target_source.txt"), describer
+
+
+@pytest.mark.parametrize("trial", range(4))
+def test_real_pair_with_random_yaw_and_shift_registers_within_10cm_1deg(pair, trial):
+    src, tgt_desc, tgt_cloud, T_ref, describer = pair
+    A = random_offset(np.random.default_rng(100 + trial))
+    moved = src.copy()
+    moved[:, :3] = src[:, :3] @ A[:3, :3].T + A[:3, 3]
+    r = register(describer.describe(moved), tgt_desc, prepare_cloud(moved), tgt_cloud)
+    re, te = registration_errors(r.T, T_ref @ np.linalg.inv(A))
+    assert te[0] < 0.10 and re[0] < 1.0, (np.degrees(np.arctan2(A[1, 0], A[0, 0])), re, te)
+    assert verify(r).accepted

@@ -1,0 +1,83 @@
+"""Verification: accept true simulated loop pairs, reject pairs of scans from different places."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+
+from pinnet.describers import FPFHDescriber
+from pinnet.registration import (
+    RegistrationConfig,
+    VerificationConfig,
+    prepare_cloud,
+    register,
+    verify,
+)
+from pinnet.registration.simulated import simulated_pairs
+
+
+@pytest.fixture(scope="module")
+def registered():
+    """Loop pairs (< 5 m) and different-place pairs (> 30 m) of one simulated world, registered."""
+    pairs = simulated_pairs(41, sensor="hdl64", style="town", true_pairs=4, false_pairs=4)
+    describer = FPFHDescriber()
+    out = []
+    for p in pairs:
+        r = register(describer.describe(p.source), describer.describe(p.target), prepare_cloud(p.source),
+                     prepare_cloud(p.target), RegistrationConfig())
+        out.append((p, r))
+    return out
+
+
+def test_true_loop_pairs_are_accepted(registered):
+    loops = [(p, r) for p, r in registered if p.is_loop]
+    assert len(loops) == 4
+    for p, r in loops:
+        v = verify(r)
+        assert v.accepted, (p.key, r.inlier_ratio, r.gicp_error, v.reasons)
+        assert v.reasons == ()
+
+
+def test_pairs_from_different_places_are_rejected(registered):
+    far = [(p, r) for p, r in registered if not p.is_loop]
+    assert len(far) == 4
+    for p, r in far:
+        v = verify(r)
+        assert not v.accepted, (p.key, p.distance, r.inlier_ratio, r.gicp_error)
+        assert v.reasons
+
+
+def _result_like(r, **kw):
+    return replace(r, **kw)
+
+
+def test_either_check_alone_rejects(registered):
+    _, r = next((p, r) for p, r in registered if p.is_loop)
+    cfg = VerificationConfig()
+    assert verify(r, cfg).accepted
+    low = verify(_result_like(r, inlier_ratio=cfg.min_inlier_ratio - 1e-3), cfg)
+    assert not low.accepted and not low.inlier_ratio_ok and low.gicp_error_ok
+    high = verify(_result_like(r, gicp_error=cfg.max_gicp_error * 1.01), cfg)
+    assert not high.accepted and high.inlier_ratio_ok and not high.gicp_error_ok
+    assert not verify(_result_like(r, gicp_error=float("nan")), cfg).accepted
+    weak = verify(_result_like(r, num_correspondence_inliers=cfg.min_correspondence_inliers - 1), cfg)
+    assert not weak.accepted and "too few consistent correspondences" in weak.reasons
+    assert not verify(_result_like(r, coarse_ok=False), cfg).accepted
+    relaxed = replace(cfg, min_correspondence_inliers=0)
+    assert verify(_result_like(r, num_correspondence_inliers=1), relaxed).accepted
+
+
+def test_the_papers_plain_pipeline_is_not_failed_by_the_clique_count(registered):
+    """Without a robust step every correspondence counts as an inlier."""
+    p, _ = next((p, r) for p, r in registered if p.is_loop)
+    describer = FPFHDescriber()
+    r = register(describer.describe(p.source), describer.describe(p.target), prepare_cloud(p.source),
+                 prepare_cloud(p.target), RegistrationConfig.paper())
+    assert r.num_correspondence_inliers == r.num_correspondences and verify(r).coarse_ok
+
+
+def test_thresholds_are_typed_and_documented():
+    cfg = VerificationConfig()
+    assert 0.0 < cfg.min_inlier_ratio < 1.0 and cfg.max_gicp_error > 0 and cfg.min_correspondence_inliers >= 3
+    assert "validation" in (VerificationConfig.__doc__ or "")
