@@ -9,14 +9,16 @@ machine hits both alike; a 512 x 512 matmul "contention probe" (~2.5 ms on a qui
 machine) is printed before and after, so that a noisy run can be recognised and rerun.
 Target: ``cpu`` <= 150 ms per scan on 2 threads. Finishes in about a minute.
 
-OpenMP wait policy: unless OMP_WAIT_POLICY is already set, this script sets it to PASSIVE
-before torch loads (it can only be set before the OpenMP runtimes start, so ``describe``
-cannot do it itself). torch and pykdtree each bring a libgomp whose idle threads spin by
-default; on a 2-core machine shared with other work, the spinning threads of one runtime (or
-another tenant) stall every parallel region of the other. Measured on this shared VM, cpu
-preset, 2 threads, both runs under the same load: 221 (145) ms median (min) with PASSIVE
-against 4767 (2955) ms with the default spinning. Run with OMP_WAIT_POLICY=ACTIVE to see the
-default behaviour; deployments should set PASSIVE in the process environment.
+OpenMP wait policy (set it in the environment; it cannot change once torch has loaded):
+torch and pykdtree each bring a libgomp whose idle threads spin for a while before sleeping
+(the default). Measured side by side on this 2-core VM, cpu preset, 2 threads (median (min) ms):
+
+                                    default           OMP_WAIT_POLICY=PASSIVE   1 thread
+    quiet machine (probe ~1.5 ms)   86-112 (80-101)   169-176 (139-142)         154-170 (136-144)
+    both cores busy with others     745-4767          221-518
+
+so the 150 ms target holds with the default policy on cores the robot does not share; where
+the cores are shared, OMP_WAIT_POLICY=PASSIVE avoids the collapse at the price of ~70 ms.
 
 Stages: preprocess (crop, numpy -> torch), pyramid (voxel levels, k-d trees, neighbour
 indices: pinnet.ops), backbone (KPConv-FPN), keypoints (detection + saliency), covariances
@@ -34,10 +36,8 @@ import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch / pykdtree load libgomp
-
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+import numpy as np
+import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable without installing
 
@@ -112,7 +112,7 @@ def main() -> None:
 
     print(f"# PinNet describe speed: {len(scans)} real HDL-64E scans ({args.scans.name}), "
           f"{args.reps} passes, {args.threads} torch threads, random weights\n")
-    print(f"torch {torch.__version__}, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}; contention probe "
+    print(f"torch {torch.__version__}, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', '(default)')}; contention probe "
           f"(512x512 matmul, ~2.5 ms when quiet): {probe_before:.1f} ms before, {probe_after:.1f} ms after; "
           f"{elapsed:.0f} s of timing\n")
     header = "| stage, ms: median (min) | " + " | ".join(f"`{n}`" for n in names) + " |"

@@ -1,0 +1,51 @@
+"""`pinnet train`: checkpoints resume to exactly the state an uninterrupted run reaches, and
+the run leaves its log, summary and loadable weights."""
+
+import csv
+
+import pytest
+import torch
+
+from pinnet.training.pairs import PairSetConfig, simulated_pair_set
+from pinnet.training.trainer import TrainConfig, train
+
+
+@pytest.fixture(scope="module")
+def pairs_file(tmp_path_factory):
+    ps = simulated_pair_set([3], ["town"], ["vlp16"], PairSetConfig(pairs_per_scan=2), robots=1, frames=60,
+                            stride=10, progress=False)
+    path = tmp_path_factory.mktemp("pairs") / "train.npz"
+    ps.save(path)
+    return path
+
+
+def _cfg(pairs_file, out, steps):
+    return TrainConfig(pairs=[str(pairs_file)], val_pairs=[str(pairs_file)], out=str(out), preset="tiny",
+                       steps=steps, log_every=1, val_every=2, val_size=2, lr=1e-3)
+
+
+def test_resumed_training_reaches_the_same_weights_as_an_uninterrupted_run(pairs_file, tmp_path):
+    train(_cfg(pairs_file, tmp_path / "straight", 4), progress=False)
+    train(_cfg(pairs_file, tmp_path / "resumed", 2), progress=False)
+    train(_cfg(pairs_file, tmp_path / "resumed", 4), resume=True, progress=False)
+    a = torch.load(tmp_path / "straight" / "checkpoint.pt", weights_only=False)["model"]
+    b = torch.load(tmp_path / "resumed" / "checkpoint.pt", weights_only=False)["model"]
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.allclose(a[k].float(), b[k].float(), atol=1e-6), k
+    rows = list(csv.DictReader((tmp_path / "resumed" / "train_log.csv").open()))
+    assert [int(r["step"]) for r in rows] == [1, 2, 3, 4]
+    assert rows[-1]["val_loss"] != ""
+
+
+def test_training_writes_weights_that_load_for_inference(pairs_file, tmp_path):
+    from pinnet.model import PinNet
+
+    summary = train(_cfg(pairs_file, tmp_path / "run", 1), progress=False)
+    model = PinNet.load(summary["weights"])
+    assert model.cfg.descriptor_dim == 32
+
+
+def test_resume_without_a_checkpoint_says_so(pairs_file, tmp_path):
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        train(_cfg(pairs_file, tmp_path / "none", 2), resume=True, progress=False)
