@@ -14,7 +14,7 @@ torch and pykdtree each bring a libgomp whose idle threads spin for a while befo
 (the default). Measured side by side on this 2-core VM, cpu preset, 2 threads (median (min) ms):
 
                                     default           OMP_WAIT_POLICY=PASSIVE   1 thread
-    quiet machine (probe ~1.5 ms)   86-112 (80-101)   169-176 (139-142)         154-170 (136-144)
+    quiet machine (probe ~1.5 ms)   86-112 (72-101)   169-176 (139-142)         154-170 (136-144)
     both cores busy with others     745-4767          221-518
 
 so the 150 ms target holds with the default policy on cores the robot does not share; where
@@ -126,10 +126,12 @@ def main() -> None:
     for name in names:
         cfg = nets[name].cfg
         med = statistics.median(samples[name]["describe"])
-        verdict = "meets" if med <= TARGET_MS else "misses"
+        verdict = ""
+        if name == "cpu":  # the target is the cpu preset's; the paper preset shows the full-size cost
+            verdict = f" ({'meets' if med <= TARGET_MS else 'misses'} the {TARGET_MS:.0f} ms target)"
         print(f"- `{name}`: first voxel {cfg.first_voxel} m, levels {cfg.num_levels}, channels {cfg.init_dim}->"
               f"{'/'.join(map(str, cfg.level_dims))}, k = {cfg.keypoint_k}, d = {cfg.model_dim}, "
-              f"N_sa = {cfg.num_layers}: median {med:.1f} ms per scan ({verdict} the {TARGET_MS:.0f} ms target)")
+              f"N_sa = {cfg.num_layers}: median {med:.1f} ms per scan{verdict}")
 
 
 if __name__ == "__main__":

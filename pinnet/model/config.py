@@ -6,9 +6,9 @@ Presets (``PinNetConfig.preset(name)``):
            about 19.6k / 8.1k / 3.0k / 978 points on a 60 m-cropped HDL-64E scan, APIS.md
            section 10), KPConv-FPN channels as GeoTransformer's (64 -> 128/256/512/1024, dense
            features 256), k = 64 keypoint neighbours, 256-d descriptors, N_sa = 3,
-           beta_d = 1/4.8, beta_n = 1/15 deg. About 0.9 s per scan on 2 CPU cores.
+           beta_d = 1/4.8, beta_n = 1/15 deg. About 0.7 s per scan on 2 CPU cores.
 ``cpu``    the default: sized so that ``describe`` of a real HDL-64E scan takes <= 150 ms on 2
-           cores (bench/describe_speed.py: ~85-110 ms median when the cores are not shared).
+           cores (bench/describe_speed.py: 86-103 ms median when the cores are not shared).
            First voxel 0.6 m (levels 0.6 / 1.2 / 2.4 / 4.8 m, ~8.1k / 3.0k / 978 / 351 points),
            channels 16 -> 32/64/128/256, K = 16-24 neighbours; keypoint module (k = 64) and
            transformer (256-d, 4 heads, 3 layers) as in the paper.
