@@ -1,6 +1,6 @@
 """Speed, shortlist recall and memory of the descriptor database; distortion of compression.
 
-    .venv/bin/python bench/retrieval_speed.py [--sizes 1000,100000] [--queries 100] [--no-distortion]
+    .venv/bin/python bench/retrieval_speed.py [--sizes 1000,100000] [--queries 100] [--no-distortion] [--no-hnsw]
 
 Data: :mod:`pinnet.retrieval.synthetic` (256-d, 512 keypoints per scan, clustered words with
 Zipf frequencies). ``--planted`` (200) places are stored through ``DescriptorDatabase.add``
@@ -8,7 +8,9 @@ Zipf frequencies). ``--planted`` (200) places are stored through ``DescriptorDat
 of the same place. The other keyframes are distractors built in the compressed domain, so
 100k of them fit the time budget: each of their 384 rows is the PQ code of a random landmark
 from a bank of 32k encoded landmarks (word + place spread, the world's own model), with random
-uint8 saliency; keypoints are zero bytes (retrieval never reads them). Their keys are the
+uint8 saliency; keypoints are zero bytes (retrieval never reads them). Like the rows of a real
+scan, half of the bank's landmarks carry observation noise (their PQ errors are then
+distributed like the planted keyframes', which the error correction is sensitive to). Their keys are the
 database's own key function, pooled through a sparse matrix over the bank (pooling is linear;
 the script checks it equals ``DescriptorDatabase._keys_of`` on a few rows).
 
@@ -166,7 +168,7 @@ def filter_table(db: DescriptorDatabase, queries: list, k: int) -> list[str]:
     keys = [db.key_model.key(db.codec.cap(q)) for q in queries]
     for name, robot, frame, other in [("none", None, None, False), ("window 50, robot r0", "r0", big_frame, False),
                                       ("other robots only (r0)", "r0", None, True)]:
-        elig, elig_all = db._eligibility(robot, frame, db.config.exclude_window, other)
+        elig, elig_all, _ = db._eligibility(robot, frame, db.config.exclude_window, other)
         frac = float(elig_all().mean())
         times, same = {"overfetch": [], "selector": []}, 0
         with compute_threads(db.config.query_threads):
@@ -183,35 +185,41 @@ def filter_table(db: DescriptorDatabase, queries: list, k: int) -> list[str]:
     return lines
 
 
-def flat_vs_hnsw(db: DescriptorDatabase, queries: list, k: int) -> list[str]:
+def index_kinds(db: DescriptorDatabase, queries: list, k: int, hnsw: bool) -> list[str]:
+    """The same keys in each index kind: search time, recall of the planted match, build."""
     keys = db._index.keys()
-    flat = KeyIndex(keys.shape[1], replace(db.config.index, hnsw_min_rows=10**12))
-    t0 = time.perf_counter()
-    flat.add(keys)
-    t_flat = time.perf_counter() - t0
     qkeys = [db.key_model.key(db.codec.cap(q)) for q in queries]
+    planted = [db._rows[p] for p in range(len(queries))]
     everything = lambda rows: np.ones(len(rows), bool)  # noqa: E731
-    out, rec = {"flat": [], db.index_kind: []}, 0.0
-    with compute_threads(db.config.query_threads):
-        for key in qkeys:
-            t0 = time.perf_counter()
-            exact, _ = flat.search(key, k, everything)
-            out["flat"].append(time.perf_counter() - t0)
-            t0 = time.perf_counter()
-            approx, _ = db._index.search(key, k, everything)
-            out[db.index_kind].append(time.perf_counter() - t0)
-            rec += len(set(exact.tolist()) & set(approx.tolist())) / k
-    return [f"| key index at {len(keys):,} | search ms, median (p90) | build |", "|---|---|---|",
-            f"| IndexFlatL2 | {ms(out['flat'])} | {t_flat:.1f} s |",
-            f"| {db.index_kind} (M={db.config.index.hnsw_m}, efSearch={db.config.index.ef_search}) | "
-            f"{ms(out[db.index_kind])} | (above) |",
-            f"| recall@{k} of {db.index_kind} against flat | {rec / len(qkeys):.3f} | |"]
+    kinds = [("IndexFlatL2 (fp32)", IndexConfig(flat="fp32", hnsw_min_rows=10**12), [None]),
+             ("IndexScalarQuantizer 8-bit (default)", IndexConfig(hnsw_min_rows=10**12), [None])]
+    if hnsw:
+        kinds.append((f"IndexHNSWFlat M={db.config.index.hnsw_m} efC={db.config.index.ef_construction}",
+                      IndexConfig(hnsw_min_rows=0), [64, 256, 1024]))
+    lines = [f"| key index, {len(keys):,} keys | efSearch | search ms, median (p90) | planted in top {k} | build |",
+             "|---|---|---|---|---|"]
+    for name, cfg, efs in kinds:
+        index = KeyIndex(keys.shape[1], cfg)
+        t0 = time.perf_counter()
+        index.add(keys)
+        t_build = time.perf_counter() - t0
+        for ef in efs:
+            if ef is not None:
+                index.config = replace(cfg, ef_search=ef)
+            times, hits = [], 0
+            with compute_threads(db.config.query_threads):
+                for key, row in zip(qkeys, planted):
+                    t0 = time.perf_counter()
+                    rows, _ = index.search(key, k, everything)
+                    times.append(time.perf_counter() - t0)
+                    hits += row in rows
+            lines.append(f"| {name} | {ef or '-'} | {ms(times)} | {hits / len(qkeys):.2f} | {t_build:.1f} s |")
+    return lines
 
 
 def distortion_lines(world: SyntheticWorld, default: KeyframeCodec) -> list[str]:
     state, cfg = default.state(), default.config
     variants = {
-        "384 x fp16": CompressionConfig(384, "fp16"),
         "384 x int8_vector": CompressionConfig(384, "int8_vector"),
         "64 x int8_vector": CompressionConfig(64, "int8_vector"),
         "384 x PQ 32x8, no rotation": CompressionConfig(384, "pq", pq_rotation="none"),
@@ -235,14 +243,17 @@ def main() -> None:
     ap.add_argument("--planted", type=int, default=200)
     ap.add_argument("--training", type=int, default=800, help="training keyframes for the codec + whitening")
     ap.add_argument("--no-distortion", action="store_true")
+    ap.add_argument("--no-hnsw", action="store_true", help="skip building HNSW over the largest size")
+    ap.add_argument("--error-weight", type=float, default=DatabaseConfig.error_correction_weight)
     args = ap.parse_args()
     sizes = [int(s) for s in args.sizes.split(",")]
     t_start = time.perf_counter()
     rng = np.random.default_rng(0)
     world = SyntheticWorld(SyntheticConfig())
-    # OPQ with 10 iterations instead of the default 25, to keep the bench short (relative PQ
-    # error measured 0.37 against 0.33 at 50 iterations): the table slightly understates OPQ
-    config = DatabaseConfig(compression=CompressionConfig(opq_iterations=10))
+    # OPQ with 5 iterations on 12k descriptors instead of the default 25 on 65k, to keep the
+    # bench short (relative PQ error measured 0.37 at 10 iterations, 0.33 at 50): the tables
+    # slightly understate the default codec
+    config = DatabaseConfig(compression=CompressionConfig(opq_iterations=5), error_correction_weight=args.error_weight)
 
     print(f"# retrieval bench: {world.config.dim}-d, {world.config.keypoints} keypoints per scan, "
           f"cap {config.compression.max_keypoints}, s={config.s}, k_shortlist={config.k_shortlist}", file=sys.stderr)
@@ -250,8 +261,8 @@ def main() -> None:
     training = [world.scan(TRAIN0 + p, 0) for p in range(args.training)]
     t_gen = time.perf_counter() - t0
     t0 = time.perf_counter()
-    # PQ / OPQ fit on 20k descriptors (to keep the bench short); whitening sees all keyframes
-    template = DescriptorDatabase.fitted(world.config.dim, training, config, codec_sample=20_000)
+    with compute_threads(1):  # faiss k-means: 39 s on one OpenMP thread, 60 s on two (shared cores)
+        template = DescriptorDatabase.fitted(world.config.dim, training, config, codec_sample=12_000)
     codec = template.codec
     t_fit = time.perf_counter() - t0
     print(f"training scans {t_gen:.1f} s, fit codec + whitening {t_fit:.1f} s", file=sys.stderr)
@@ -268,7 +279,7 @@ def main() -> None:
         print(f"N={n:,}: built in {t_build:.1f} s, queried; peak RSS {rss_gb():.2f} GB", file=sys.stderr)
         if n == max(sizes):
             extra += ["", *filter_table(db, queries[:50], config.k_shortlist)]
-            extra += ["", *flat_vs_hnsw(db, queries[:50], config.k_shortlist)]
+            extra += ["", *index_kinds(db, queries, config.k_shortlist, not args.no_hnsw)]
         del db
 
     print(f"\n## Query against N stored keyframes (ms, median (p90) over {args.queries} queries)\n")
@@ -289,7 +300,7 @@ def main() -> None:
         ann = statistics.median(big["shortlist"]) / statistics.median(small["shortlist"])
         print(f"\nquery time ratio N={rows[-1][0]:,} / N={rows[0][0]:,}: {ratio:.2f}x (ANN stage alone {ann:.2f}x)")
     print("\n".join(extra))
-    print(f"\nfit (codec on 20k descriptors + key whitening on {args.training} keyframes): {t_fit:.1f} s; "
+    print(f"\nfit (codec on 12k descriptors + key whitening on {args.training} keyframes): {t_fit:.1f} s; "
           f"peak RSS {rss_gb():.2f} GB")
     if not args.no_distortion:
         print("\n## Compression: bytes per keyframe and distortion of d(P, Q) against fp32 with all 512 keypoints\n")

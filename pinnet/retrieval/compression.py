@@ -5,30 +5,49 @@ Bytes per keyframe (K keypoints, D = 256), without the shared, once-per-fleet co
     keypoints   fp32 12 B | fp16 6 B | int16 6 B + 24 B header (per-axis offset, step)
     scores      fp32  4 B | fp16 2 B | uint8 1 B +  8 B header (offset, step)
     descriptor  fp32 4D | fp16 2D | int8_vector D + 2 (fp16 scale) | int8_dim D (fitted scales)
-                | pq M * bits / 8 (faiss ProductQuantizer, fitted)  -- each after an optional
-                PCA to ``pca_dim`` (fitted), which replaces D by pca_dim.
+                | pq M * bits / 8 (faiss ProductQuantizer, optional OPQ rotation, fitted)
+                -- each after an optional PCA to ``pca_dim`` (fitted), which replaces D;
+                + 1 B quantisation error per descriptor for PQ / PCA (``error_correction``)
 
-    setting (K x descriptor)                 per keypoint   per keyframe
-    512 x fp32        (the network output)   1024+12+4      532,480 B  (520 KiB)
-    512 x int8_vector                         258+6+2       136,216 B  (133 KiB)
-    256 x int8_vector                         258+6+2        68,120 B  ( 66.5 KiB)
-     64 x int8_vector  (fits 16 KB...)        258+6+2        17,048 B  -> too few pairs: s=256
-                                                              needs m*n >= 256 and K=64 leaves
-                                                              only 4096 pairs to choose from
-    256 x PCA-64 int8_vector                   66+6+2        18,968 B  (over)
-    256 x PCA-48 int8_vector                   50+6+2        14,872 B
-    256 x pq 32x8 (8-d sub-vectors)            32+6+2        10,264 B  (10.0 KiB)  <- default
-    384 x pq 32x8                              32+6+2        15,384 B  (15.0 KiB)
-    256 x pq 64x8 (4-d sub-vectors)            64+6+2        18,456 B  (over)
+    setting (K x descriptor, int16 keypoints)     per keypoint    per keyframe
+    512 x fp32, fp32 kp + scores (network out)    1024+12+4       532,480 B  (520 KiB)
+    512 x int8_vector, fp16 scores                 258+6+2        136,216 B
+    256 x int8_vector, fp16 scores                 258+6+2         68,120 B
+     64 x int8_vector, fp16 scores                 258+6+2         17,048 B  over, and too few
+                                                                  pairs: s = 256 of 64 x 64
+    256 x PCA-48 int8_vector, fp16 scores           50+6+2         14,872 B  only if low-rank
+    256 x PQ 32x8, fp16 scores                      32+6+2         10,264 B
+    384 x PQ 32x8, fp16 scores                      32+6+2         15,384 B
+    384 x PQ 32x8 + error byte, uint8 scores     32+1+6+1         15,392 B  <- default
+    256 x PQ 64x8 (4-d sub-vectors)                 64+6+2         18,456 B  over
 
-So 16 KB leaves roughly 40-60 bytes per keypoint for a useful K (>= 256 keeps s = 256 pairs a
-small fraction, 0.4 %, of the m * n matrix). Only a fitted quantiser gets a 256-d descriptor
-into that: PQ (no assumption on the spectrum) or PCA + int8 (good only when the descriptors
-are low-rank). The default, K = 256 with PQ 32 x 8 bit, is ~10 KB and leaves headroom for the
-message envelope; the measured distortion of every row is in ``bench/retrieval_speed.py`` and
-:mod:`pinnet.retrieval.distortion`. Codebooks (PQ: 32 x 256 x 8 floats = 256 KiB; PCA: D x
-pca_dim) are fitted once on training descriptors and shipped with the weights; every robot
-and the server must use the same one (:meth:`KeyframeCodec.state`).
+16 KB leaves ~40 bytes per keypoint at a useful K. Only a fitted quantiser gets a 256-d
+descriptor that small: PQ (1 bit per dimension, no assumption on the spectrum) or PCA + int8
+(only for low-rank descriptors). Measured on :mod:`pinnet.retrieval.synthetic` (F1-max of
+top-1 place recognition against fp32 with all 512 keypoints; 60 stored scans, 30 revisit +
+30 new-place queries; the bench prints the current table):
+
+    256 x fp32 (the cap alone)                    -0.09      <- keypoints matter most
+    384 x OPQ 32x8 + error byte  (15,768 B fp16)  -0.016
+    320 x OPQ 32x8 + error byte  (13,144 B)       -0.035
+    256 x OPQ 32x8 + error byte                   -0.14 (10 OPQ iterations; -0.24 without OPQ)
+    192 x PQ 64x8 + error byte   (14,040 B)       -0.34
+    512 x PQ 16x8 + error byte   (12,824 B)       -1.0   (16 B per 256-d vector is too coarse)
+    256 x PQ 32x8 without the error byte          -1.0   (see KeyframeCodec.decode_coded)
+
+So the default spends the budget on keypoints (384, the largest K that fits) with the
+cheapest usable descriptor: OPQ + PQ 32 x 8 bit (relative reconstruction error
+|x - x^| / |x| 0.33-0.37 for 50-10 OPQ iterations, against 0.47 for plain PQ, same bytes) plus
+one byte of stored error, which re-ranking subtracts. Scores are uint8 (they only rank and
+weight keypoints): the 384 B saved leave ~1 KB for the message envelope under 16 KiB (600 B
+under 16,000 B). Whether F1-max stays within 0.005 of fp32 must be measured on the trained
+network (``distortion_report`` takes any codec); the synthetic model is pessimistic: its
+descriptors need ~128 of 256 dimensions for 93 % of the variance, learned ones are usually
+lower-rank, where PQ and PCA both do better.
+
+Codebooks (OPQ rotation 256 x 256 and PQ 32 x 256 x 8 floats: 512 KiB) are fitted once on
+training descriptors and shipped with the weights; every robot and the server must use the
+same one (:meth:`KeyframeCodec.state`).
 
 Keypoints as int16 with a per-keyframe per-axis offset/step, not fp16: fp16 has a 6.25 cm step
 between 64 and 128 m (10-bit mantissa), int16 over a 160 m extent has 2.4 mm (error <= 1.2 mm)
@@ -202,8 +221,9 @@ class KeyframeCodec:
         codec = cls(config, x.shape[1])
         if config.pca_dim is not None:
             mean = x.mean(0)
-            _, _, vt = np.linalg.svd(x - mean, full_matrices=False)  # rows = principal axes
-            codec.mean, codec.projection = mean, np.ascontiguousarray(vt[: config.pca_dim])
+            lam, vec = np.linalg.eigh(np.cov(x - mean, rowvar=False))  # principal axes, ascending
+            codec.mean = mean.astype(np.float32)
+            codec.projection = np.ascontiguousarray(vec[:, np.argsort(lam)[::-1][: config.pca_dim]].T, np.float32)
         if config.descriptors == "pq" and config.pq_rotation == "opq":
             y = codec._project(x)
             # OPQ: measured on the synthetic 256-d descriptors, PQ 32x8 relative error

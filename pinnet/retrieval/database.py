@@ -9,7 +9,8 @@ Query pipeline (per query, one thread of control, not thread-safe):
 
 1. cap the query to the codec's ``max_keypoints`` by saliency (the stored side was capped the
    same way), global key from its fp32 descriptors;
-2. shortlist ``k_shortlist`` eligible rows from the key index (flat, or HNSW when large);
+2. shortlist ``k_shortlist`` eligible rows from the key index (an exact 8-bit scan, ~2 ms at
+   100k keys; HNSW from 1M, see :mod:`pinnet.retrieval.index` for why not earlier);
 3. re-rank the shortlist with d(P, Q) on the compressed candidates (batched matmul, top-s);
 4. return the ``top`` best, nearest first, with their s correspondences as (query keypoint
    index in the description as given, stored keypoint index; see :meth:`description`).
@@ -21,9 +22,9 @@ Eligibility ("filters"): a row is eligible when it is alive (not removed) and
 
 Removal is a tombstone: the row stays in the HNSW graph (which cannot delete) and is filtered
 out; once tombstones exceed ``compact_dead_fraction`` of the rows (and ``compact_min_dead``),
-the store is compacted and the index rebuilt from the live keys (:meth:`compact`; at 100k
-keyframes an HNSW rebuild takes ~15 s, so a server may prefer calling it when idle and
-setting the fraction to 1).
+the store is compacted and the index rebuilt from the live keys (:meth:`compact`; the flat
+scan rebuilds in well under a second at 100k, an HNSW graph at 1M would take minutes, so a
+server that large may prefer calling it when idle and setting the fraction to 1).
 """
 
 from __future__ import annotations
@@ -58,11 +59,13 @@ class DatabaseConfig:
     # d(P, Q) moves by <= 4e-4 -- a hundredth of what PQ codes move it. "float32" for exactness.
     rerank_precision: Precision = "bfloat16"
     # scale w of the stored quantisation error subtracted in re-ranking (KeyframeCodec.decode_coded).
-    # w = 1 is unbiased for true matches, but measured on the synthetic world (K = 384, 60
-    # stored scans, F1-max; fp32 at all 512 keypoints: 1.0): PQ 32x8 w = 0.5 / 0.75 / 1 /
-    # 1.25 / 1.5 -> 0.28 / 0.64 / 0.88 / 0.98 / 1.00, OPQ w = 1 / 1.5 / 2 / 3 -> 0.98 / 1.00 /
-    # 1.00 / 1.00. A query-time knob (no re-encoding): re-tune it on real descriptors.
-    error_correction_weight: float = 1.5
+    # w = 1 makes true-match pairs unbiased (their ADC distance is inflated by ~err^2).
+    # Measured on the synthetic world (K = 384, 60 stored scans, F1-max; fp32 with all 512
+    # keypoints: 1.0): PQ 32x8 w = 0.5 / 0.75 / 1 / 1.25 / 1.5 -> 0.28 / 0.64 / 0.88 / 0.98 /
+    # 1.00, OPQ w = 1 / 1.5 / 2 / 3 -> 0.98 / 1.00 / 1.00 / 1.00; but with coarse 4-bit codes
+    # w = 1.5 drives true matches' d to 0 (clamped), so the principled 1 is the default. A
+    # query-time knob (no re-encoding): tune it on real descriptors.
+    error_correction_weight: float = 1.0
     compact_dead_fraction: float = 0.25
     compact_min_dead: int = 64
     compression: CompressionConfig = field(default_factory=CompressionConfig)
@@ -171,6 +174,7 @@ class DescriptorDatabase:
         self._rows: dict[int, int] = {}
         self._robots: list[str] = []
         self._robot_code: dict[str, int] = {}
+        self._robot_alive = np.zeros(0, np.int64)  # live rows per robot code
 
     @classmethod
     def fitted(cls, dim: int, training: Sequence[Description], config: DatabaseConfig | None = None,
@@ -305,6 +309,8 @@ class DescriptorDatabase:
         for r in new_robots:
             self._robot_code[r] = len(self._robots)
             self._robots.append(r)
+        self._robot_alive = np.concatenate([self._robot_alive, np.zeros(len(new_robots), np.int64)])
+        np.add.at(self._robot_alive, codes, 1)
         self._meta.extend(ids, codes, frames)
         with compute_threads(self.config.query_threads if n < 256 else None):  # bulk HNSW adds use all cores
             self._index.add(keys)
@@ -335,6 +341,7 @@ class DescriptorDatabase:
         """Forget a keyframe; it is never returned again. KeyError when absent."""
         row = self._rows.pop(int(key_id))
         self._meta.alive[row] = False
+        self._robot_alive[self._meta.robot[row]] -= 1
         dead = self.dead_rows
         if dead >= self.config.compact_min_dead and dead > self.config.compact_dead_fraction * self._meta.n:
             self.compact()
@@ -367,9 +374,12 @@ class DescriptorDatabase:
     # ---- query ------------------------------------------------------------------------------
 
     def _eligibility(self, robot: str | None, frame_index: int | None, window: int, other_only: bool):
-        """-> (eligible(rows) -> mask, eligible_all() -> mask)."""
+        """-> (eligible(rows) -> mask, eligible_all() -> mask, lower bound of the eligible fraction)."""
         m = self._meta
         code = -1 if robot is None else self._robot_code.get(robot, -1)
+        alive = max(len(self._rows), 1)
+        filtered = code >= 0 and (other_only or frame_index is not None)
+        fraction = 1.0 - self._robot_alive[code] / alive if filtered else 1.0
 
         def eligible(rows: np.ndarray) -> np.ndarray:
             ok = m.alive[rows].copy()
@@ -381,7 +391,7 @@ class DescriptorDatabase:
                     ok &= ~same | (m.frame[rows] < frame_index - window)
             return ok
 
-        return eligible, lambda: eligible(np.arange(m.n))
+        return eligible, lambda: eligible(np.arange(m.n)), fraction
 
     def query(self, description: Description, *, robot: str | None = None, frame_index: int | None = None,
               k_shortlist: int | None = None, top: int = 1, exclude: int | None = None,
@@ -413,9 +423,9 @@ class DescriptorDatabase:
         key = self.key_model.keys(desc[None], scores[None])[0]
         t1 = time.perf_counter()
         window = self.config.exclude_window if exclude is None else int(exclude)
-        eligible, eligible_all = self._eligibility(robot, frame_index, window, other_robots_only)
+        eligible, eligible_all, fraction = self._eligibility(robot, frame_index, window, other_robots_only)
         k = max(k_shortlist or self.config.k_shortlist, top)
-        rows, key_d = self._index.search(key, k, eligible, eligible_all)
+        rows, key_d = self._index.search(key, k, eligible, eligible_all, eligible_fraction=fraction)
         t2 = time.perf_counter()
         result: list[Candidate] = []
         if len(rows):

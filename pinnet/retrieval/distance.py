@@ -80,20 +80,23 @@ _PAD = 1e30  # squared distance of a padded candidate row: larger than any real 
 
 
 def _augmented(f: torch.Tensor, g: torch.Tensor, row_offset: torch.Tensor | None,
-               col_offset: torch.Tensor | None, valid: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-    """[f, |f|^2 + row_offset, 1] and [-2 g, 1, |g|^2 + col_offset], zero-padded to a multiple of
+               col_offset: torch.Tensor | None, valid: torch.Tensor | None,
+               dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """[-2 f, |f|^2 + row_offset, 1] and [g, 1, |g|^2 + col_offset], zero-padded to a multiple of
     16 columns: one matmul then gives every squared distance, norms and offsets included, with
     no extra (C, m, n) pass (measured: 16 x 384 x 384 x 256, the two broadcast adds of a
-    separate norm term cost ~3 ms next to a ~17 ms matmul)."""
+    separate norm term cost ~3 ms next to a ~17 ms fp32 matmul). The -2 sits on the query
+    side so the C * n candidate rows are copied once, straight into ``dtype``."""
     m, d = f.shape
     c, n, _ = g.shape
     width = -(-(d + 2) // 16) * 16
-    fa = torch.zeros((m, width), dtype=torch.float32)
-    ga = torch.zeros((c, n, width), dtype=torch.float32)
-    fa[:, :d], ga[:, :, :d] = f, g * -2.0
+    fa = torch.zeros((m, width), dtype=dtype)
+    ga = torch.zeros((c, n, width), dtype=dtype)
+    fa[:, :d] = f * -2.0
     fa[:, d] = (f * f).sum(1) + (0.0 if row_offset is None else row_offset)
     fa[:, d + 1] = 1.0
     gsq = (g * g).sum(2) + (0.0 if col_offset is None else col_offset)
+    ga[:, :, :d] = g
     ga[:, :, d] = 1.0
     ga[:, :, d + 1] = gsq if valid is None else torch.where(valid, gsq, torch.full_like(gsq, _PAD))
     return fa, ga
@@ -132,14 +135,14 @@ def batched_scan_distances(
         return BatchDistances(np.full(c, np.inf, np.float32), np.zeros((c, 0, 2), np.int64),
                               np.zeros((c, 0), np.float32), np.zeros(c, np.int64))
     valid = None if (cnt >= n).all() else torch.from_numpy(np.arange(n)[None, :] < cnt[:, None])
-    fa, ga = _augmented(f, g, None if row_offset is None else _as_tensor(row_offset),
-                        None if col_offset is None else _as_tensor(col_offset), valid)
-    if precision == "bfloat16":
-        d2 = torch.matmul(fa.to(torch.bfloat16), ga.to(torch.bfloat16).transpose(1, 2)).to(torch.float32)
-    elif precision == "float32":
-        d2 = torch.matmul(fa, ga.transpose(1, 2))     # (C, m, n)
-    else:
+    dtypes = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+    if precision not in dtypes:
         raise ValueError(f"unknown precision {precision!r}")
+    fa, ga = _augmented(f, g, None if row_offset is None else _as_tensor(row_offset),
+                        None if col_offset is None else _as_tensor(col_offset), valid, dtypes[precision])
+    # (C, m, n) squared distances; selection in fp32 (measured: 4.2 ms against 5.7-9 ms on bf16,
+    # while the bf16 matmul itself takes 6.6-7.5 ms against 17-18 ms in fp32)
+    d2 = torch.matmul(fa, ga.transpose(1, 2)).to(torch.float32)
     vals, flat = smallest_entries(d2, k)
     num_pairs = np.minimum(k, m * cnt)
     dist = vals.clamp_min_(0.0).sqrt_().numpy()

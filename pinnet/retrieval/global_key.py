@@ -151,12 +151,14 @@ class GlobalKeyModel:
         if len(x) < 2:
             raise ValueError("whitening needs at least 2 training keyframes (a few times the key dimension)")
         mu = x.mean(0)
-        _, sv, vt = np.linalg.svd(x - mu, full_matrices=False)
-        lam = np.zeros(x.shape[1])
-        lam[: len(sv)] = sv**2 / len(x)
+        # eigh of the (P, P) covariance rather than an SVD of the (n, P) data: same axes, and
+        # ~100x cheaper for n >> P (an SVD of 300 x 64 took 0.6 s in the test suite when
+        # OpenBLAS threads had to wait for torch's / faiss's spinning OpenMP threads)
+        lam, vec = np.linalg.eigh(np.cov(x - mu, rowvar=False, bias=True))
+        order = np.argsort(lam)[::-1]
+        lam, basis = np.maximum(lam[order], 0.0), vec[:, order].T
         g = self.dim_out
-        basis = np.zeros((g, x.shape[1]))
-        basis[: min(g, len(vt))] = vt[:g]
+        basis = basis[:g]
         scale = 1.0 / np.sqrt(lam[:g] + self.config.whiten_eps * lam[0] + 1e-12)
         self.mean, self.projection = mu.astype(np.float32), (basis * scale[:, None]).astype(np.float32)
 

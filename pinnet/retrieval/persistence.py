@@ -101,6 +101,7 @@ def load_database(path: Path) -> DescriptorDatabase:
         db._store.append_many(store)
         db._meta = _Meta.from_columns(cols)
         db._robots, db._robot_code = robots, {r: i for i, r in enumerate(robots)}
+        db._robot_alive = np.bincount(cols["robot"][cols["alive"]], minlength=len(robots)).astype(np.int64)
         live = np.flatnonzero(cols["alive"])
         db._rows = {int(k): int(r) for k, r in zip(cols["key_id"][live].tolist(), live.tolist())}
         if len(db._rows) != len(live):

@@ -104,10 +104,14 @@ class SyntheticWorld:
         return Description(pos, desc, scores)
 
     def random_landmarks(self, n: int, seed: int = 0) -> np.ndarray:
-        """n landmark descriptors (n, D) of unrelated places (word + place spread, Zipf words):
-        the building blocks of distractor keyframes."""
+        """n keypoint descriptors (n, D) of unrelated places, distributed like the rows of a
+        scan: a fraction ``overlap`` observed with noise, the rest as generated (word + place
+        spread, Zipf words). The building blocks of cheap distractor keyframes."""
         rng = np.random.default_rng([self.config.seed, 3, seed])
-        return _unit(self._landmarks(rng, n) @ self._rotation.T)
+        x = self._landmarks(rng, n)
+        noisy = rng.uniform(size=n) < self.config.overlap
+        x[noisy] = _unit(x[noisy] + self.config.observation_noise * self._shaped(rng, int(noisy.sum())))
+        return _unit(x @ self._rotation.T)
 
     def is_shared(self, index: np.ndarray) -> np.ndarray:
         """Whether keypoint rows of an (uncapped) scan are shared landmarks."""

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import csv
 import json
+import signal
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -91,7 +93,22 @@ def _validate(model, loss_fn, val: PairSet, cfg: TrainConfig) -> tuple[float, fl
     return float(np.mean(losses)), float(np.mean(inl))
 
 
+def _interrupt(signum, frame):  # noqa: ARG001
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict:
+    """Run (or resume) training; SIGTERM, like Ctrl-C, stops after writing a checkpoint."""
+    if threading.current_thread() is not threading.main_thread():
+        return _train(cfg, resume, progress)
+    previous = signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        return _train(cfg, resume, progress)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _train(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
     torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
