@@ -171,3 +171,18 @@ def test_compressed_distance_tracks_fp32(world: SyntheticWorld, sample: np.ndarr
             np.testing.assert_array_equal(dm.argmin(1), ref.argmin(1))
     # the correction removes the inflation of true matches (~err^2) that plain PQ distances have
     assert errs[True] < 0.5 * errs[False]
+
+
+def test_distortion_measurement_on_given_keyframes(world: SyntheticWorld) -> None:
+    from pinnet.retrieval.distortion import measure_distortion
+
+    database = [world.scan(p, 0) for p in range(10)]
+    queries = [world.scan(p, 1) for p in range(5)] + [world.scan(100 + p, 1) for p in range(5)]
+    truth = np.array([0, 1, 2, 3, 4, -1, -1, -1, -1, -1])
+    cfg = CompressionConfig(48, "int8_vector")
+    ref, (row,) = measure_distortion(database, queries, truth, {"int8": cfg}, s=32)
+    assert ref.f1max == 1.0 and ref.bytes_per_keyframe == 64 * (4 * DIM + 12 + 4)
+    assert row.bytes_per_keyframe == cfg.bytes_per_keyframe(DIM, 64)
+    assert row.top1_agree == 1.0 and abs(row.f1max_delta) < 1e-9
+    with pytest.raises(ValueError, match="fit_sample"):
+        measure_distortion(database, queries, truth, {"pq": CompressionConfig(48, "pq", pq_subquantizers=16)})

@@ -63,8 +63,10 @@ class DatabaseConfig:
     # Measured on the synthetic world (K = 384, 60 stored scans, F1-max; fp32 with all 512
     # keypoints: 1.0): PQ 32x8 w = 0.5 / 0.75 / 1 / 1.25 / 1.5 -> 0.28 / 0.64 / 0.88 / 0.98 /
     # 1.00, OPQ w = 1 / 1.5 / 2 / 3 -> 0.98 / 1.00 / 1.00 / 1.00; but with coarse 4-bit codes
-    # w = 1.5 drives true matches' d to 0 (clamped), so the principled 1 is the default. A
-    # query-time knob (no re-encoding): tune it on real descriptors.
+    # w = 1.5 drives true matches' d to 0 (clamped), and in the database bench (planted
+    # revisits among 1k / 20k) w = 1 and 1.5 both re-rank the planted match first whenever it
+    # is shortlisted; so the principled 1 is the default. A query-time knob (no re-encoding):
+    # tune it on real descriptors.
     error_correction_weight: float = 1.0
     compact_dead_fraction: float = 0.25
     compact_min_dead: int = 64

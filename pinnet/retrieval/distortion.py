@@ -28,7 +28,7 @@ from pinnet.retrieval.rerank import QueryProjection, rerank
 from pinnet.retrieval.synthetic import SyntheticWorld
 
 __all__ = ["DistortionRow", "f1_max_top1", "distance_matrix", "compressed_distance_matrix",
-           "distortion_report"]
+           "measure_distortion", "distortion_report"]
 
 
 @dataclass(frozen=True)
@@ -83,20 +83,16 @@ def _rank(x: np.ndarray) -> np.ndarray:
     return r
 
 
-def distortion_report(world: SyntheticWorld, settings: Mapping[str, CompressionConfig | KeyframeCodec], *,
-                      stored: int = 100, revisits: int = 50, new_places: int = 50, fit_scans: int = 40,
-                      s: int = PAPER_S, error_weight: float = 1.0) -> tuple[DistortionRow, list[DistortionRow]]:
-    """The fp32 reference row and one row per setting (a config, fitted here on scans of other
-    places, or an already fitted codec)."""
-    db_fp32 = [world.scan(p, 0) for p in range(stored)]
-    q_fp32 = [world.scan(p, 1) for p in range(revisits)]
-    q_fp32 += [world.scan(stored + p, 1) for p in range(new_places)]
-    positive = np.arange(len(q_fp32)) < revisits
-    truth = np.where(positive, np.arange(len(q_fp32)), -1)
-    needs_fit = any(not isinstance(v, KeyframeCodec) and v.needs_fit for v in settings.values())
-    fit_sample = np.concatenate([world.scan(10_000_000 + p, 0).descriptors for p in range(fit_scans if needs_fit else 0)]
-                                or [np.zeros((0, world.config.dim), np.float32)])
-    dim = world.config.dim
+def measure_distortion(database: list[Description], queries: list[Description], truth: np.ndarray,
+                       settings: Mapping[str, CompressionConfig | KeyframeCodec], fit_sample: np.ndarray | None = None,
+                       s: int = PAPER_S, error_weight: float = 1.0) -> tuple[DistortionRow, list[DistortionRow]]:
+    """Distortion of any keyframes (synthetic or a real describer's output): ``truth[q]`` is the
+    database index of query q's true revisit, or -1 for a query without one. Settings are
+    configs (fitted here on ``fit_sample`` descriptors when they need it) or fitted codecs."""
+    truth = np.asarray(truth)
+    positive = truth >= 0
+    dim = database[0].descriptors.shape[1]
+    k_max = max(len(d) for d in database)
 
     def row(name: str, dmat: np.ndarray, nbytes: int, ref: np.ndarray | None, ref_f1: float) -> DistortionRow:
         best = dmat.argmin(1)
@@ -104,12 +100,11 @@ def distortion_report(world: SyntheticWorld, settings: Mapping[str, CompressionC
         if ref is None:
             return DistortionRow(name, nbytes, 1.0, 1.0, f1, 0.0)
         rho = float(np.corrcoef(_rank(dmat.ravel()), _rank(ref.ravel()))[0, 1])
-        agree = float((best == ref.argmin(1))[positive].mean())
+        agree = float((best == ref.argmin(1))[positive].mean()) if positive.any() else 1.0
         return DistortionRow(name, nbytes, rho, agree, f1, f1 - ref_f1)
 
-    ref = distance_matrix([q.descriptors for q in q_fp32], [d.descriptors for d in db_fp32], s)
-    fp32_bytes = CompressionConfig(None, "fp32", keypoints="fp32", scores="fp32").bytes_per_keyframe(
-        dim, world.config.keypoints)
+    ref = distance_matrix([q.descriptors for q in queries], [d.descriptors for d in database], s)
+    fp32_bytes = CompressionConfig(None, "fp32", keypoints="fp32", scores="fp32").bytes_per_keyframe(dim, k_max)
     ref_row = row("fp32, all keypoints", ref, fp32_bytes, None, 0.0)
     rows = []
     for name, setting in settings.items():
@@ -117,8 +112,25 @@ def distortion_report(world: SyntheticWorld, settings: Mapping[str, CompressionC
             codec, cfg = setting, setting.config
         else:
             cfg = setting
+            if cfg.needs_fit and fit_sample is None:
+                raise ValueError(f"setting {name!r} needs fitting: pass fit_sample")
             codec = KeyframeCodec.fit(cfg, fit_sample) if cfg.needs_fit else KeyframeCodec(cfg, dim)
-        qs = [codec.cap(q).descriptors for q in q_fp32]
-        dmat = compressed_distance_matrix(codec, qs, db_fp32, s, error_weight)
-        rows.append(row(name, dmat, cfg.bytes_per_keyframe(dim, world.config.keypoints), ref, ref_row.f1max))
+        qs = [codec.cap(q).descriptors for q in queries]
+        dmat = compressed_distance_matrix(codec, qs, database, s, error_weight)
+        rows.append(row(name, dmat, cfg.bytes_per_keyframe(dim, k_max), ref, ref_row.f1max))
     return ref_row, rows
+
+
+def distortion_report(world: SyntheticWorld, settings: Mapping[str, CompressionConfig | KeyframeCodec], *,
+                      stored: int = 100, revisits: int = 50, new_places: int = 50, fit_scans: int = 40,
+                      s: int = PAPER_S, error_weight: float = 1.0) -> tuple[DistortionRow, list[DistortionRow]]:
+    """:func:`measure_distortion` on the synthetic world: ``stored`` places, ``revisits`` of them
+    queried with another view, plus ``new_places`` queries without a match; codecs that need
+    fitting are fitted on scans of ``fit_scans`` other places."""
+    database = [world.scan(p, 0) for p in range(stored)]
+    queries = [world.scan(p, 1) for p in range(revisits)] + [world.scan(stored + p, 1) for p in range(new_places)]
+    truth = np.where(np.arange(len(queries)) < revisits, np.arange(len(queries)), -1)
+    needs_fit = any(not isinstance(v, KeyframeCodec) and v.needs_fit for v in settings.values())
+    fit_sample = (np.concatenate([world.scan(10_000_000 + p, 0).descriptors for p in range(fit_scans)])
+                  if needs_fit and fit_scans > 0 else None)
+    return measure_distortion(database, queries, truth, settings, fit_sample, s, error_weight)
