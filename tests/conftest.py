@@ -43,3 +43,41 @@ def small_fleet(tmp_path_factory):
     cfg = SimulationConfig(world_seed=11, style="town", robots=2, frames=8, sensor="vlp16", odometry_drift=0.01)
     summary = simulate(cfg, out, progress=False)
     return out, cfg, summary
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """One torch thread for a test module: on a shared 2-core machine a busy second core
+    stalls every 2-thread OpenMP region (measured 22 ms -> 80-300 ms per tiny forward pass)."""
+    import torch
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+@pytest.fixture(scope="session")
+def town_drive(town_world):
+    """World-frame poses (40, 4, 4) of one VLP-16 robot driving `town_world`."""
+    from pinnet.simulator import SimulationConfig, plan_fleet
+
+    cfg = SimulationConfig(world_seed=3, style="town", robots=1, frames=40, sensor="vlp16")
+    return next(iter(plan_fleet(town_world, cfg).values()))
+
+
+@pytest.fixture(scope="session")
+def town_scan(town_world, town_drive):
+    """scan(frame, seed) -> the VLP-16 scan (N, 4) of `town_drive` at that frame."""
+    import numpy as np
+
+    from pinnet.simulator import sensor_profile
+    from pinnet.simulator.lidar import LidarSimulator
+
+    lidar = LidarSimulator(town_world, sensor_profile("vlp16"))
+
+    def scan(frame: int, seed: int | None = None):
+        rng = np.random.default_rng(frame if seed is None else seed)
+        return lidar.scan(town_drive[frame], frame / 10.0, frame, rng)
+
+    return scan

@@ -22,27 +22,15 @@ from pinnet.training.losses import (
 CROP = 25.0
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def pair(town_world):
+def pair(town_drive, town_scan):
     """(source points, target points, T_target_source): two VLP-16 scans ~5 m apart."""
-    from pinnet.simulator import SimulationConfig, plan_fleet, sensor_profile
-    from pinnet.simulator.lidar import LidarSimulator
-
-    traj = next(iter(plan_fleet(town_world, SimulationConfig(world_seed=3, style="town", robots=1, frames=40,
-                                                              sensor="vlp16")).values()))
-    lidar = LidarSimulator(town_world, sensor_profile("vlp16"))
     i, j = 0, 25
-    src = lidar.scan(traj[i], i / 10, i, np.random.default_rng(i))
-    tgt = lidar.scan(traj[j], j / 10, j, np.random.default_rng(j))
-    T = torch.from_numpy(np.linalg.inv(traj[j]) @ traj[i]).float()
+    src, tgt = town_scan(i), town_scan(j)
+    T = torch.from_numpy(np.linalg.inv(town_drive[j]) @ town_drive[i]).float()
     return torch.from_numpy(crop_scan(src, CROP)), torch.from_numpy(crop_scan(tgt, CROP)), T
 
 

@@ -14,24 +14,12 @@ from pinnet.model.pinnet import CHECKPOINT_VERSION, crop_scan
 CROP = 25.0
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """One torch thread: on a shared 2-core machine a busy second core stalls every 2-thread
-    OpenMP region (measured 22 ms -> 80-300 ms per tiny forward pass)."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def scan(town_world) -> np.ndarray:
-    from pinnet.simulator import SimulationConfig, plan_fleet, sensor_profile
-    from pinnet.simulator.lidar import LidarSimulator
-
-    traj = next(iter(plan_fleet(town_world, SimulationConfig(world_seed=3, style="town", robots=1, frames=40,
-                                                              sensor="vlp16")).values()))
-    return LidarSimulator(town_world, sensor_profile("vlp16")).scan(traj[0], 0.0, 0, np.random.default_rng(0))
+def scan(town_scan) -> np.ndarray:
+    return town_scan(0, seed=0)
 
 
 @pytest.fixture(scope="module")

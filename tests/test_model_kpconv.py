@@ -14,12 +14,7 @@ from pinnet.model.kpconv import KPConv, compute_influence, kernel_points
 from pinnet.ops import build_pyramid, radius_neighbors
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_kernel_is_the_centre_plus_14_rhombic_dodecahedron_vertices():
