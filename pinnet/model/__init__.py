@@ -56,8 +56,9 @@ Loss-side choices and deviations are listed in pinnet/training/losses.py.
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from pinnet._lazy import lazy_exports
 
 _EXPORTS = {
     "PinNetConfig": "config",
@@ -87,14 +88,4 @@ if TYPE_CHECKING:
     from .transformer import PlaneTransformer
 
 
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{module}", __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())

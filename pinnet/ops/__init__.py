@@ -8,8 +8,9 @@ nor scipy; the first attribute access imports the submodule that defines it.
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from pinnet._lazy import lazy_exports
 
 _EXPORTS = {
     "voxel_subsample": "voxel",
@@ -36,14 +37,4 @@ if TYPE_CHECKING:
     from .voxel import voxel_keys, voxel_subsample
 
 
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{module}", __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())
