@@ -15,8 +15,9 @@ faiss.
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from pinnet._lazy import lazy_exports
 
 _EXPORTS = {
     "PAPER_S": "distance",
@@ -53,14 +54,4 @@ if TYPE_CHECKING:
     from .synthetic import SyntheticConfig, SyntheticWorld
 
 
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{module}", __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())
