@@ -49,3 +49,22 @@ def test_training_writes_weights_that_load_for_inference(pairs_file, tmp_path):
 def test_resume_without_a_checkpoint_says_so(pairs_file, tmp_path):
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         train(_cfg(pairs_file, tmp_path / "none", 2), resume=True, progress=False)
+
+
+def test_validation_inlier_ratio_counts_correspondences_that_the_true_pose_aligns():
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from pinnet.training.trainer import correspondence_inlier_ratio
+
+    rng = np.random.default_rng(0)
+    desc = torch.nn.functional.normalize(torch.randn(300, 32), dim=1)
+    kp = torch.from_numpy(rng.uniform(-20, 20, (300, 3)).astype(np.float32))
+    T = np.eye(4)
+    T[:3, 3] = [2.0, -1.0, 0.5]
+    src = SimpleNamespace(descriptors=desc, keypoints=kp)
+    moved = SimpleNamespace(descriptors=desc, keypoints=kp + torch.tensor([2.0, -1.0, 0.5]))
+    assert correspondence_inlier_ratio(src, moved, T, s=100) == 1.0
+    scrambled = SimpleNamespace(descriptors=desc[torch.randperm(300)], keypoints=moved.keypoints)
+    assert correspondence_inlier_ratio(src, scrambled, T, s=100) < 0.1

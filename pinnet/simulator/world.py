@@ -77,7 +77,7 @@ class World:
 
     # ---------------------------------------------------------------- static objects
     def _build_static(self) -> None:
-        s, rng = self.style, self._rng
+        s = self.style
         v, f, r = ground_mesh(self.terrain, self.roads, self.lo, self.hi, GROUND_SPACING, s.curb_height)
         self._batch("ground").add((v, f), r)
         self._buildings()

@@ -67,15 +67,16 @@ def _forward_pair(model, pair, generator=None):
 
 
 def correspondence_inlier_ratio(out_src, out_tgt, T: np.ndarray, s: int = 256, radius: float = 1.0) -> float:
-    """Of the s most similar keypoint pairs (the paper's correspondences), the fraction that
-    land within `radius` of each other under the true transform: the quantity SVD needs."""
-    d = torch.cdist(out_src.descriptors, out_tgt.descriptors)
-    s = min(s, d.numel())
-    flat = torch.topk(d.flatten(), s, largest=False).indices
-    i, j = flat // d.shape[1], flat % d.shape[1]
-    Tt = torch.as_tensor(T, dtype=out_src.keypoints.dtype)
-    moved = out_src.keypoints[i] @ Tt[:3, :3].T + Tt[:3, 3]
-    return float((torch.linalg.norm(moved - out_tgt.keypoints[j], dim=1) < radius).float().mean())
+    """Of the paper's s correspondences (eq. 3's smallest descriptor distances), the fraction
+    that land within `radius` of each other under the true transform: what SVD needs."""
+    from pinnet.registration.matching import match_descriptors
+
+    m = match_descriptors(out_src.descriptors.detach().numpy(), out_tgt.descriptors.detach().numpy(), s)
+    if len(m.source_idx) == 0:
+        return 0.0
+    src = out_src.keypoints.detach().numpy()[m.source_idx]
+    moved = src @ T[:3, :3].T + T[:3, 3]
+    return float((np.linalg.norm(moved - out_tgt.keypoints.detach().numpy()[m.target_idx], axis=1) < radius).mean())
 
 
 def _validate(model, loss_fn, val: PairSet, cfg: TrainConfig) -> tuple[float, float]:
