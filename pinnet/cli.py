@@ -116,6 +116,11 @@ def train(
     lr: float = typer.Option(5e-5, "--lr", help="Adam learning rate (the paper's 5e-5)."),
     seed: int = typer.Option(0, "--seed"),
     threads: int = typer.Option(2, "--threads", min=1),
+    weight_transform: float = typer.Option(0.1, "--weight-transform", min=0.0,
+                                           help="Weight of the transformation loss (m^2) after the warm-up."),
+    transform_warmup: int = typer.Option(2000, "--transform-warmup", min=0,
+                                         help="Steps trained on the circle + Chamfer losses only."),
+    lr_decay_every: int = typer.Option(2000, "--lr-decay-every", min=1, help="Halve the rate every N steps."),
     resume: bool = typer.Option(False, "--resume", help="Continue from OUT/checkpoint.pt."),
 ) -> None:
     """Train PinNet on pairs of overlapping scans with the paper's losses and augmentation.
@@ -123,7 +128,9 @@ def train(
     from pinnet.training.trainer import TrainConfig, train as run
 
     cfg = TrainConfig(pairs=[str(p) for p in pairs], val_pairs=[str(p) for p in val_pairs], out=str(out),
-                      preset=preset, steps=steps, lr=lr, seed=seed, threads=threads)
+                      preset=preset, steps=steps, lr=lr, seed=seed, threads=threads,
+                      weight_transform=weight_transform, transform_warmup_steps=transform_warmup,
+                      lr_decay_every=lr_decay_every)
     summary = run(cfg, resume=resume)
     print(json.dumps(summary, indent=1, default=float))
 

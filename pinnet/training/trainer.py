@@ -13,7 +13,7 @@ import json
 import signal
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -41,6 +41,14 @@ class TrainConfig:
     val_every: int = 250
     val_size: int = 24               # validation pairs per evaluation (fixed subset)
     checkpoint_every_s: float = 180.0
+    # Loss weights. The transformation loss (m^2, hundreds with random descriptors) drowns the
+    # circle loss early on (first run, docs/TRAINING.md), and an SVD over random
+    # correspondences teaches nothing, so it starts only after a warm-up on the circle and
+    # Chamfer terms -- the order GeoTransformer-style training uses (matching first, pose after).
+    weight_circle: float = 1.0
+    weight_transform: float = 0.1
+    weight_chamfer: float = 1.0
+    transform_warmup_steps: int = 2000
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
 
@@ -49,13 +57,16 @@ LOG_FIELDS = ["step", "elapsed_s", "lr", "loss", "circle", "transform", "chamfer
 LOGGED_TERMS = LOG_FIELDS[4:10]
 
 
-def _model_and_loss(preset: str, seed: int):
+def _model_and_losses(cfg: TrainConfig):
+    """The model and two loss functions: the warm-up one (no transformation term) and the full one."""
     from pinnet.model import PinNet, PinNetConfig
     from pinnet.training.losses import LossConfig, pinnet_loss
 
-    model = PinNet.from_config(PinNetConfig.preset(preset), seed=seed)
-    loss_cfg = LossConfig()
-    return model, (lambda a, b, T: pinnet_loss(a, b, T, loss_cfg))
+    model = PinNet.from_config(PinNetConfig.preset(cfg.preset), seed=cfg.seed)
+    full = LossConfig(weight_circle=cfg.weight_circle, weight_transform=cfg.weight_transform,
+                      weight_chamfer=cfg.weight_chamfer)
+    warm = replace(full, weight_transform=0.0)
+    return model, (lambda a, b, T: pinnet_loss(a, b, T, warm)), (lambda a, b, T: pinnet_loss(a, b, T, full))
 
 
 def _forward_pair(model, pair, generator=None):
@@ -121,7 +132,7 @@ def _train(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
 
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    model, loss_fn = _model_and_loss(cfg.preset, cfg.seed)
+    model, warmup_loss_fn, loss_fn = _model_and_losses(cfg)
     model.train()
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.lr_decay_every, gamma=cfg.lr_decay)
@@ -163,7 +174,8 @@ def _train(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
             # resumed run repeats exactly what an uninterrupted one would have done
             gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
             a, b = _forward_pair(model, pair, gen)
-            terms = loss_fn(a, b, torch.from_numpy(pair.T_target_source).float())
+            step_loss = warmup_loss_fn if step < cfg.transform_warmup_steps else loss_fn
+            terms = step_loss(a, b, torch.from_numpy(pair.T_target_source).float())
             opt.zero_grad(set_to_none=True)
             terms["total"].backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
