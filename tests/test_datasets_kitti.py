@@ -207,7 +207,7 @@ def test_pose_count_mismatch_names_both_counts(tmp_path: Path) -> None:
     poses = tmp_path / "s" / "poses.txt"
     poses.write_text("".join(poses.read_text().splitlines(keepends=True)[:3]))
     with pytest.raises(DatasetError, match=r"poses\.txt: .*3 poses for 4 frames"):
-        open_sequence(tmp_path / "s")
+        open_sequence(tmp_path / "s").poses
 
 
 def test_times_count_mismatch_names_both_counts(tmp_path: Path) -> None:
@@ -236,11 +236,21 @@ def test_malformed_pose_line_names_file_line_and_problem(tmp_path: Path, line: s
         read_kitti_poses(path)
 
 
-def test_malformed_pose_file_in_a_sequence_is_reported_on_open(tmp_path: Path) -> None:
+def test_malformed_pose_file_is_reported_when_poses_are_read(tmp_path: Path) -> None:
     write_sequence(tmp_path / "s", n=2)
     (tmp_path / "s" / "poses.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0\n")
+    seq = open_sequence(tmp_path / "s")
+    assert seq.has_pose_file
     with pytest.raises(DatasetError, match=r"poses\.txt: line 2"):
-        open_sequence(tmp_path / "s")
+        seq.poses
+
+
+def test_scans_are_readable_without_touching_a_broken_pose_file(tmp_path: Path) -> None:
+    # Tools that work from scans alone must not depend on the ground truth in any way.
+    write_sequence(tmp_path / "s", n=2)
+    (tmp_path / "s" / "poses.txt").write_text("not a pose file\n")
+    seq = open_sequence(tmp_path / "s")
+    assert len(seq) == 2 and seq[1].shape[1] == 4 and seq.times is not None
 
 
 @pytest.mark.parametrize(
@@ -291,4 +301,4 @@ def test_poses_of_a_scan_folder_are_optional_and_checked(tmp_path: Path) -> None
     assert isinstance(seq, PointCloudFolder) and seq.poses is None and len(seq) == 2
     write_kitti_poses(tmp_path / "poses.txt", random_poses(3))
     with pytest.raises(DatasetError, match="3 poses for 2 frames"):
-        open_sequence(tmp_path)
+        open_sequence(tmp_path).poses
