@@ -1,0 +1,169 @@
+"""One replay, start to finish (the CLI is a thin layer over :func:`run_replay`)."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from replay.assemble import frame_poses, read_agent_trajectory
+from replay.config import ReplayConfig
+from replay.processes import Child, ReplayError, free_port, start, stop
+from replay.report import evaluate, ground_truth, loop_record, plot_map, summary_lines, write_loops, write_poses
+from replay.watch import FleetWatch
+
+
+def _say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _wait_for_server(watch: FleetWatch, server: Child, timeout_s: float = 120.0) -> None:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        server.check_alive()
+        if server.proc.poll() is not None:
+            raise ReplayError(f"the map server exited early; see {server.log}:\n{server.tail()}")
+        if watch.server_status(timeout=1.0) is not None:
+            return
+        time.sleep(0.5)
+    raise ReplayError(f"the map server did not answer its status query within {timeout_s:.0f} s; see {server.log}")
+
+
+def _agent_args(cfg: ReplayConfig, robot: str, seq: Path, endpoint: str) -> list[str]:
+    args = ["--fleet", cfg.fleet, "--robot", robot, "--source", f"kitti:{seq}", "--connect", endpoint,
+            "--rate", cfg.rate, "--describer", cfg.describer, "--outbox", str(cfg.out / "outbox" / robot),
+            "--trajectory-out", str(cfg.out / "agents")]
+    if cfg.odometry:
+        odo = seq / cfg.odometry
+        if not odo.is_file():
+            raise ReplayError(f"--odometry {cfg.odometry}: {odo} does not exist")
+        args += ["--odometry", str(odo)]
+    if cfg.frames:
+        args += ["--frames", cfg.frames]
+    return args + list(cfg.agent_args)
+
+
+def run_replay(cfg: ReplayConfig) -> dict:
+    t0 = time.monotonic()
+    out = cfg.out
+    out.mkdir(parents=True, exist_ok=True)
+    port = cfg.port or free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    logs = out / "logs"
+    # The replay's own session is the fleet's router (the documented router deployment, on
+    # loopback): every process connects to it, and it observes what they publish.
+    watch = FleetWatch(cfg.fleet, listen=endpoint)
+    children: list[Child] = []
+    codes: dict[str, int | None] = {}
+    try:
+        server_args = ["--fleet", cfg.fleet, "--connect", endpoint, "--record", str(out / "run.mcap"),
+                       "--out", str(out / "server")]
+        if cfg.mcap is not None:
+            server_args += ["--resume", str(cfg.mcap)]
+        server = start("mapserver", "mapserver", server_args + list(cfg.server_args), logs)
+        children.append(server)
+        _wait_for_server(watch, server)
+        robots = cfg.robots
+        for robot, seq in zip(robots, cfg.sequences):
+            children.append(start(f"agent-{robot}", "agents", _agent_args(cfg, robot, Path(seq), endpoint), logs))
+        _say(f"replay: map server and {len(robots)} agents running on {endpoint}; logs in {logs}")
+
+        def check() -> None:
+            for c in children:
+                c.check_alive()
+
+        last = [0.0]
+
+        def progress(status: dict) -> None:
+            if time.monotonic() - last[0] < 10:
+                return
+            last[0] = time.monotonic()
+            per = status.get("robots", {})
+            parts = [f"{r}: {v.get('keyframes', 0)} kf, {v.get('verified', 0)} loops" for r, v in sorted(per.items())]
+            _say(f"  [{time.monotonic() - t0:5.0f} s] " + "; ".join(parts) + f"; queue {status.get('queue', '?')}")
+
+        settled = watch.wait_until_settled(robots, cfg.settle_s, cfg.timeout_s, check, progress)
+        if not settled:
+            _say(f"replay: not settled within {cfg.timeout_s:.0f} s; writing what there is")
+        final_status = watch.server_status() or {}
+        codes = stop(children[1:])           # agents first (they hold nothing the server needs now)
+        codes.update(stop(children[:1]))     # then the server: it writes its exports on SIGTERM
+        snap = watch.snapshot()
+    finally:
+        leftovers = [c for c in children if c.proc.poll() is None]
+        if leftovers:
+            stop(leftovers, timeout_s=10)
+        watch.close()
+    return _write_outputs(cfg, snap, final_status, codes, settled, time.monotonic() - t0)
+
+
+def _write_outputs(cfg: ReplayConfig, snap, status: dict, codes: dict, settled: bool, wall_s: float) -> dict:
+    out = cfg.out
+    update = snap.map_update
+    if update is None:
+        raise ReplayError("no map update was received from the server")
+    robots = cfg.robots if cfg.sequences else sorted(update.keyframe_poses)
+    poses, odometry, frame_of, line_of, frames = {}, {}, {}, {}, {}
+    for robot in robots:
+        kp = update.keyframe_poses.get(robot)
+        if kp is None:
+            continue
+        if cfg.sequences:
+            traj = read_agent_trajectory(out / "agents" / robot)
+            poses[robot] = frame_poses(traj, np.asarray(kp.seqs), np.asarray(kp.poses))
+            odometry[robot] = traj.odometry
+            first = _first_frame(cfg.frames)
+            frames[robot] = np.arange(first, first + len(traj.odometry))
+            frame_of[robot] = {int(s): int(first + ln) for s, ln in zip(traj.keyframe_seqs, traj.keyframe_lines)}
+            line_of[robot] = {int(s): int(ln) for s, ln in zip(traj.keyframe_seqs, traj.keyframe_lines)}
+        else:  # a recorded run: keyframe poses are all there is
+            poses[robot] = np.asarray(kp.poses)
+            line_of[robot] = {int(s): i for i, s in enumerate(kp.seqs)}
+    write_poses(out, poses)
+    loops = [loop_record(lp, frame_of) for lp in snap.loops]
+    write_loops(out, loops)
+    merged = {r: bool(update.merged.get(r, False)) for r in poses}
+    kf_bytes = {r: sum(v.values()) for r, v in snap.keyframe_bytes.items()}
+    n_kf = sum(len(v) for v in snap.keyframe_bytes.values())
+    minutes = sum(len(odometry.get(r, [])) for r in poses) / 10.0 / 60.0  # sensor time at 10 Hz
+    report = {
+        "robots": {r: {"frames": int(len(poses[r])), "keyframes": int(len(update.keyframe_poses[r].seqs)),
+                       "merged": merged[r], "keyframe_bytes": int(kf_bytes.get(r, 0)),
+                       "resends": int(snap.keyframe_resends.get(r, 0)),
+                       "server": status.get("robots", {}).get(r, {})} for r in poses},
+        "keyframes": int(sum(len(update.keyframe_poses[r].seqs) for r in poses)),
+        "loops": {"intra": sum(not lp["inter_robot"] for lp in loops), "inter": sum(lp["inter_robot"] for lp in loops)},
+        "bytes": {"keyframe_total": int(sum(kf_bytes.values())),
+                  "per_keyframe": float(sum(kf_bytes.values()) / max(n_kf, 1)),
+                  "per_robot_minute": float(sum(kf_bytes.values()) / minutes) if minutes > 0 else 0.0},
+        "rejected_messages": status.get("rejected_messages", {}),
+        "settled": settled, "exit_codes": codes, "wall_s": round(wall_s, 1),
+        "config": {"describer": cfg.describer, "rate": cfg.rate, "odometry": cfg.odometry or "kiss-icp",
+                   "sequences": [str(s) for s in cfg.sequences], "mcap": str(cfg.mcap) if cfg.mcap else None},
+    }
+    gt_aligned = None
+    if cfg.evaluate and cfg.sequences:
+        gt = ground_truth(dict(zip(cfg.robots, cfg.sequences)), frames)
+        if gt is None:
+            report["evaluation"] = None
+        else:
+            report["evaluation"] = evaluate(poses, odometry, gt, merged)
+            # GT moved into the estimate's frame for the picture
+            A = np.linalg.inv(np.asarray(report["evaluation"]["alignment"]))
+            gt_aligned = {r: A @ g for r, g in gt.items()}
+    plot_map(out / "map.png", poses, loops, line_of, merged, gt_aligned)
+    (out / "report.json").write_text(json.dumps(report, indent=1, default=float))
+    for line in summary_lines(report):
+        print(line)
+    print(f"  outputs: {out}/poses/, loops.jsonl, run.mcap, report.json, map.png")
+    return report
+
+
+def _first_frame(frames: str | None) -> int:
+    if not frames:
+        return 0
+    a = frames.split(":")[0]
+    return int(a) if a else 0
