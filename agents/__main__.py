@@ -1,0 +1,5 @@
+"""`python -m agents` = `pinnet-agent`."""
+
+from agents.cli import main
+
+main()
