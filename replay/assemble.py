@@ -22,25 +22,30 @@ from pinnet.datasets import read_kitti_poses
 
 @dataclass(frozen=True)
 class AgentTrajectory:
-    odometry: np.ndarray        # (N, 4, 4) odom-from-lidar, one per processed frame, in order
+    odometry: np.ndarray        # (N, 4, 4) odom-from-lidar, one per input frame of the run, in order
     keyframe_seqs: np.ndarray   # (M,) int
     keyframe_lines: np.ndarray  # (M,) row of `odometry` each keyframe was made from
+    first_frame: int = 0        # source frame index of row 0
 
 
 def read_agent_trajectory(folder: Path) -> AgentTrajectory:
-    """`folder/odometry.txt` (KITTI) and `folder/keyframes.txt` (lines `seq frame_index`), as
-    `pinnet-agent --trajectory-out` writes them (frame_index counts processed frames from the
-    first one of the run, so it is also the row of odometry.txt)."""
+    """What `pinnet-agent --trajectory-out` writes: `odometry.txt` (KITTI, one line per processed
+    frame), `frames.txt` (`frame_index stamp` of each of those lines) and `keyframes.txt`
+    (`seq frame_index`). A frame the agent skipped (a nearly empty scan) has no line; it gets
+    the pose of the frame before it, so the result has one row per frame from the first to
+    the last processed one."""
     odometry = read_kitti_poses(folder / "odometry.txt")
-    table = np.loadtxt(folder / "keyframes.txt", dtype=np.int64, ndmin=2)
-    if table.size == 0:
-        table = np.zeros((0, 2), dtype=np.int64)
-    seqs, frames = table[:, 0], table[:, 1]
-    first = frames.min() if len(frames) else 0
-    lines = frames - first
-    if len(lines) and (lines.max() >= len(odometry) or np.any(np.diff(lines) <= 0)):
-        raise ValueError(f"{folder}: keyframes.txt does not match odometry.txt ({len(odometry)} frames)")
-    return AgentTrajectory(odometry, seqs, lines)
+    frame_index = np.loadtxt(folder / "frames.txt", ndmin=2)[:, 0].astype(np.int64)
+    table = np.loadtxt(folder / "keyframes.txt", dtype=np.int64, ndmin=2).reshape(-1, 2)
+    if len(frame_index) != len(odometry) or len(odometry) == 0 or np.any(np.diff(frame_index) <= 0):
+        raise ValueError(f"{folder}: frames.txt does not match odometry.txt")
+    first = int(frame_index[0])
+    rows = np.searchsorted(frame_index, np.arange(first, frame_index[-1] + 1), side="right") - 1
+    dense = odometry[rows]
+    seqs, frames = table[:, 0], table[:, 1] - first
+    if len(frames) and (frames.min() < 0 or frames.max() >= len(dense) or np.any(np.diff(frames) <= 0)):
+        raise ValueError(f"{folder}: keyframes.txt does not match frames.txt")
+    return AgentTrajectory(dense, seqs, frames, first)
 
 
 def frame_poses(traj: AgentTrajectory, seqs: np.ndarray, poses: np.ndarray) -> np.ndarray:

@@ -35,7 +35,7 @@ def _wait_for_server(watch: FleetWatch, server: Child, timeout_s: float = 120.0)
 def _agent_args(cfg: ReplayConfig, robot: str, seq: Path, endpoint: str) -> list[str]:
     args = ["--fleet", cfg.fleet, "--robot", robot, "--source", f"kitti:{seq}", "--connect", endpoint,
             "--rate", cfg.rate, "--describer", cfg.describer, "--outbox", str(cfg.out / "outbox" / robot),
-            "--trajectory-out", str(cfg.out / "agents")]
+            "--trajectory-out", str(cfg.out / "agents"), "--quiet"]
     if cfg.odometry:
         odo = seq / cfg.odometry
         if not odo.is_file():
@@ -115,7 +115,7 @@ def _write_outputs(cfg: ReplayConfig, snap, status: dict, codes: dict, settled: 
             traj = read_agent_trajectory(out / "agents" / robot)
             poses[robot] = frame_poses(traj, np.asarray(kp.seqs), np.asarray(kp.poses))
             odometry[robot] = traj.odometry
-            first = _first_frame(cfg.frames)
+            first = traj.first_frame
             frames[robot] = np.arange(first, first + len(traj.odometry))
             frame_of[robot] = {int(s): int(first + ln) for s, ln in zip(traj.keyframe_seqs, traj.keyframe_lines)}
             line_of[robot] = {int(s): int(ln) for s, ln in zip(traj.keyframe_seqs, traj.keyframe_lines)}
@@ -161,9 +161,3 @@ def _write_outputs(cfg: ReplayConfig, snap, status: dict, codes: dict, settled: 
     print(f"  outputs: {out}/poses/, loops.jsonl, run.mcap, report.json, map.png")
     return report
 
-
-def _first_frame(frames: str | None) -> int:
-    if not frames:
-        return 0
-    a = frames.split(":")[0]
-    return int(a) if a else 0

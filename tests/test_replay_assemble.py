@@ -50,7 +50,20 @@ def test_missing_keyframe_in_the_map_update_is_an_error() -> None:
 def test_agent_trajectory_files_are_read_with_frames_counted_from_the_first(tmp_path: Path) -> None:
     odo = _drive(6)
     write_kitti_poses(tmp_path / "odometry.txt", odo)
+    (tmp_path / "frames.txt").write_text("".join(f"{100 + i} {i / 10}\n" for i in range(6)))
     (tmp_path / "keyframes.txt").write_text("0 100\n1 102\n2 105\n")  # a run that started at frame 100
     traj = read_agent_trajectory(tmp_path)
+    assert traj.first_frame == 100
     np.testing.assert_array_equal(traj.keyframe_lines, [0, 2, 5])
     np.testing.assert_allclose(traj.odometry, odo, atol=1e-9)
+
+
+def test_a_frame_the_agent_skipped_takes_the_pose_of_the_frame_before(tmp_path: Path) -> None:
+    odo = _drive(4)
+    write_kitti_poses(tmp_path / "odometry.txt", odo)
+    (tmp_path / "frames.txt").write_text("0 0\n1 0.1\n3 0.3\n4 0.4\n")  # frame 2 was skipped
+    (tmp_path / "keyframes.txt").write_text("0 0\n1 3\n")
+    traj = read_agent_trajectory(tmp_path)
+    assert len(traj.odometry) == 5
+    np.testing.assert_allclose(traj.odometry[2], odo[1], atol=1e-9)
+    np.testing.assert_array_equal(traj.keyframe_lines, [0, 3])
