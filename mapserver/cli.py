@@ -1,9 +1,134 @@
-"""`pinnet-mapserver`: the central merge server (not implemented yet; see the fleet-service issue)."""
+"""`pinnet-mapserver` (also ``python -m mapserver``): the central fleet map server.
 
+Runs until SIGTERM or SIGINT, then shuts down cleanly: finishes queued work, optimises the
+graph, writes the exports to --out and closes the MCAP log. A second signal exits at once;
+everything acknowledged is in the log anyway, and --resume continues from it.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
 import sys
+import threading
+import time
+from pathlib import Path
+
+import typer
+
+app = typer.Typer(add_completion=False, rich_markup_mode=None,
+                  help="PinNet Fleet map server: ingests robot keyframes over Zenoh, closes loops, "
+                       "optimises one pose graph, records everything to MCAP.")
+
+EPILOG = ("Example: pinnet-mapserver --fleet f1 --listen tcp/127.0.0.1:7447 --record run.mcap --out out/  "
+          "(after a crash: the same command with --resume run.mcap)")
+
+
+@app.command(epilog=EPILOG)
+def serve(
+    fleet: str = typer.Option(..., "--fleet", help="Fleet id: the server handles pinnet/<fleet>/**."),
+    record: Path = typer.Option(..., "--record", help="MCAP log to write (every received sample, the server's "
+                                                       "outputs and decisions). Must not exist unless it is also "
+                                                       "--resume or --overwrite is given."),
+    listen: list[str] = typer.Option(["tcp/127.0.0.1:7447"], "--listen",
+                                     help="Zenoh endpoint to listen on (repeatable)."),
+    connect: list[str] = typer.Option([], "--connect", help="Zenoh endpoint to connect to (repeatable)."),
+    mode: str = typer.Option("peer", "--mode", help="Zenoh session mode: peer, router or client."),
+    multicast: bool = typer.Option(False, "--multicast-scouting", help="Enable Zenoh multicast scouting "
+                                                                       "(off: explicit endpoints only)."),
+    out: Path = typer.Option(None, "--out", help="Exports at shutdown: poses/<robot>_keyframes.txt, loops.jsonl, "
+                                                 "map.ply, map.png, report.json."),
+    resume: Path = typer.Option(None, "--resume", help="Rebuild the state from this log first (it may be "
+                                                       "the --record file: it is then rewritten in place)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --record file."),
+    describer: str = typer.Option("fpfh", "--describer", help="Describer the robots use: fpfh (33-d) or pinnet."),
+    describer_dim: int = typer.Option(None, "--describer-dim", min=1,
+                                      help="Descriptor dimension (default: the describer's, 33 / 256)."),
+    exclude: int = typer.Option(50, "--exclude", min=0, help="Same-robot loops only with keyframes more than "
+                                                              "this many keyframes back."),
+    scan_timeout: float = typer.Option(2.0, "--scan-timeout", min=0.01, help="Seconds to wait for a dense scan."),
+    fsync: str = typer.Option("durable", "--fsync", help="durable (before acks), always or never."),
+    compression: str = typer.Option("lz4", "--compression", help="MCAP chunk compression: none, lz4 or zstd."),
+    status_every: float = typer.Option(10.0, "--status-every", help="Seconds between status lines on stderr "
+                                                                     "(0: none)."),
+    log_level: str = typer.Option("INFO", "--log-level", help="DEBUG, INFO, WARNING or ERROR."),
+) -> None:
+    """Serve the fleet's map until SIGTERM / SIGINT."""
+    logging.basicConfig(level=getattr(logging, log_level.upper(), logging.INFO), stream=sys.stderr,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    from mapserver.loops import LoopConfig
+    from mapserver.recorder import RecorderConfig
+    from mapserver.server import MapServer, ServerConfig, ZenohConfig
+
+    if mode not in ("peer", "router", "client"):
+        raise typer.BadParameter(f"--mode must be peer, router or client, got {mode!r}")
+    try:
+        loops = LoopConfig.for_describer(describer, describer_dim, exclude=exclude)
+        config = ServerConfig(fleet=fleet, record=record, out=out, resume=resume, overwrite=overwrite,
+                              zenoh=ZenohConfig(mode=mode, listen=tuple(listen), connect=tuple(connect),  # type: ignore[arg-type]
+                                                multicast_scouting=multicast),
+                              scan_timeout_s=scan_timeout, loops=loops,
+                              recorder=RecorderConfig(fsync=fsync, compression=compression),  # type: ignore[arg-type]
+                              progress=True)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
+
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: object) -> None:
+        if stop.is_set():
+            print(f"signal {signum} again: exiting now (the log holds everything acknowledged)", file=sys.stderr)
+            os._exit(1)
+        print(f"signal {signum}: shutting down cleanly", file=sys.stderr)
+        stop.set()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    server = MapServer(config)
+    try:
+        server.start()
+    except (FileExistsError, FileNotFoundError, ValueError) as exc:
+        print(f"pinnet-mapserver: {exc}", file=sys.stderr)
+        raise typer.Exit(2) from None
+    except Exception as exc:  # e.g. Zenoh cannot listen on the endpoint (port in use)
+        print(f"pinnet-mapserver: could not start: {type(exc).__name__}: {exc}", file=sys.stderr)
+        raise typer.Exit(2) from None
+    listening = ", ".join(listen)
+    print(f"pinnet-mapserver: fleet {fleet}, {mode} on {listening}, logging to {record}"
+          + (f", resumed {server.resume_report.summary()}" if server.resume_report else ""), file=sys.stderr)
+    try:
+        last = time.monotonic()
+        while not stop.wait(0.2):
+            if status_every > 0 and time.monotonic() - last >= status_every:
+                last = time.monotonic()
+                print(status_line(server.status()), file=sys.stderr)
+    finally:
+        server.stop()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    print(status_line(server.status()), file=sys.stderr)
+    if out is not None:
+        print(f"exports in {out}", file=sys.stderr)
+
+
+def status_line(status: dict) -> str:
+    """One line of counters for the operator's terminal."""
+    parts = []
+    for name, r in status.get("robots", {}).items():
+        parts.append(f"{name}: {r['keyframes']} kf ({r['acked']} acked), {r['verified']}/{r['candidates']} loops"
+                     f"{', merged' if r['merged'] else ''}")
+    rejected = sum(status.get("rejected_messages", {}).values())
+    return (f"[status] {'; '.join(parts) or 'no robots yet'} | loops {status.get('loops', 0)}, "
+            f"queue {status.get('queue', 0)}, rejected {rejected}")
 
 
 def main() -> None:
-    print("pinnet-mapserver: not implemented yet. The map server lands with the fleet-service "
-          "issue.", file=sys.stderr)
-    sys.exit(2)
+    try:
+        app()
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()
