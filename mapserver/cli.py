@@ -31,8 +31,9 @@ def serve(
     record: Path = typer.Option(..., "--record", help="MCAP log to write (every received sample, the server's "
                                                        "outputs and decisions). Must not exist unless it is also "
                                                        "--resume or --overwrite is given."),
-    listen: list[str] = typer.Option(["tcp/127.0.0.1:7447"], "--listen",
-                                     help="Zenoh endpoint to listen on (repeatable)."),
+    listen: list[str] = typer.Option([], "--listen",
+                                     help="Zenoh endpoint to listen on (repeatable; default "
+                                          "tcp/127.0.0.1:7447 in peer/router mode, none as a client)."),
     connect: list[str] = typer.Option([], "--connect", help="Zenoh endpoint to connect to (repeatable)."),
     mode: str = typer.Option("peer", "--mode", help="Zenoh session mode: peer, router or client."),
     multicast: bool = typer.Option(False, "--multicast-scouting", help="Enable Zenoh multicast scouting "
@@ -63,6 +64,8 @@ def serve(
 
     if mode not in ("peer", "router", "client"):
         raise typer.BadParameter(f"--mode must be peer, router or client, got {mode!r}")
+    if not listen and mode != "client":
+        listen = ["tcp/127.0.0.1:7447"]
     try:
         loops = LoopConfig.for_describer(describer, describer_dim, exclude=exclude)
         config = ServerConfig(fleet=fleet, record=record, out=out, resume=resume, overwrite=overwrite,

@@ -54,9 +54,28 @@ def replay(
         raise typer.Exit(1) from exc
 
 
+def expand_variadic(argv: list[str], option: str = "--sequences") -> list[str]:
+    """`--sequences A B C` (the documented form) -> `--sequences A --sequences B --sequences C`,
+    which is what typer parses; the list ends at the next token starting with '-'."""
+    out, i = [], 0
+    while i < len(argv):
+        out.append(argv[i])
+        if argv[i] == option:
+            i += 1
+            first = True
+            while i < len(argv) and not argv[i].startswith("-"):
+                if not first:
+                    out.append(option)
+                out.append(argv[i])
+                first, i = False, i + 1
+            continue
+        i += 1
+    return out
+
+
 def main() -> None:
     try:
-        app()
+        app(args=expand_variadic(sys.argv[1:]))
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         sys.exit(130)

@@ -51,6 +51,7 @@ def start(name: str, module: str, args: list[str], log_dir: Path) -> Child:
     env = dict(os.environ)
     # Several processes share 2 cores: one compute thread each unless the user says otherwise.
     env.setdefault("OMP_NUM_THREADS", "1")
+    env.setdefault("OPENBLAS_NUM_THREADS", "1")  # 2 BLAS threads on busy cores: 8x slower matmuls
     env.setdefault("PYTHONUNBUFFERED", "1")
     with log.open("wb") as f:
         proc = subprocess.Popen([sys.executable, "-m", module, *args], stdout=f, stderr=subprocess.STDOUT,

@@ -33,7 +33,8 @@ def _wait_for_server(watch: FleetWatch, server: Child, timeout_s: float = 120.0)
 
 
 def _agent_args(cfg: ReplayConfig, robot: str, seq: Path, endpoint: str) -> list[str]:
-    args = ["--fleet", cfg.fleet, "--robot", robot, "--source", f"kitti:{seq}", "--connect", endpoint,
+    args = ["--fleet", cfg.fleet, "--robot", robot, "--source", f"kitti:{seq}", "--mode", "client",
+            "--connect", endpoint,
             "--rate", cfg.rate, "--describer", cfg.describer, "--outbox", str(cfg.out / "outbox" / robot),
             "--trajectory-out", str(cfg.out / "agents"), "--quiet"]
     if cfg.odometry:
@@ -59,8 +60,9 @@ def run_replay(cfg: ReplayConfig) -> dict:
     children: list[Child] = []
     codes: dict[str, int | None] = {}
     try:
-        server_args = ["--fleet", cfg.fleet, "--connect", endpoint, "--record", str(out / "run.mcap"),
-                       "--out", str(out / "server")]
+        server_args = ["--fleet", cfg.fleet, "--mode", "client", "--connect", endpoint,
+                       "--record", str(out / "run.mcap"), "--out", str(out / "server"), "--describer", cfg.describer,
+                       "--status-every", "0", "--overwrite"]
         if cfg.mcap is not None:
             server_args += ["--resume", str(cfg.mcap)]
         server = start("mapserver", "mapserver", server_args + list(cfg.server_args), logs)
