@@ -34,14 +34,35 @@ def write_loops(out: Path, records: list[dict]) -> None:
             f.write(json.dumps(r) + "\n")
 
 
+def _start_pose_in_world(seq_dir: Path) -> np.ndarray | None:
+    """The simulator writes each robot's poses.txt relative to its first scan (as KITTI does) and
+    the first scan's world pose into world.json beside the sequences; None when there is none."""
+    info = Path(seq_dir).parent / "world.json"
+    if not info.is_file():
+        return None
+    try:
+        robots = json.loads(info.read_text()).get("robots", [])
+    except ValueError:
+        return None
+    name = Path(seq_dir).resolve().name
+    for r in robots:
+        if isinstance(r, dict) and r.get("name") == name and "start_pose_world" in r:
+            return np.asarray(r["start_pose_world"], dtype=np.float64)
+    return None
+
+
 def ground_truth(sequences: Mapping[str, Path], frames: Mapping[str, np.ndarray]) -> dict[str, np.ndarray] | None:
-    """World-from-lidar GT of the replayed frames, or None when a sequence has no pose file."""
+    """World-from-lidar GT of the replayed frames in ONE world frame, or None when a sequence has
+    no pose file. Poses relative to each robot's first scan are placed with world.json's start
+    poses when the simulator wrote one; otherwise the pose files must already share a frame."""
     gt = {}
     for robot, seq_dir in sequences.items():
         seq = open_sequence(seq_dir)
         if not seq.has_pose_file:
             return None
-        gt[robot] = seq.poses[frames[robot]]
+        start = _start_pose_in_world(seq_dir)
+        poses = seq.poses[frames[robot]]
+        gt[robot] = poses if start is None else start @ poses
     return gt
 
 
