@@ -135,6 +135,148 @@ def train(
     print(json.dumps(summary, indent=1, default=float))
 
 
+# ---- batch tools (pinnet.batch): describe, detect-loops, register-pairs, evaluate ------------
+
+def _batch_failure(exc: Exception) -> typer.Exit:
+    """Bad input (a missing file, a malformed line, no weights): one clear line, exit code 2."""
+    print(f"error: {exc}", file=sys.stderr)
+    return typer.Exit(code=2)
+
+
+def _single_threaded_blas() -> None:
+    # Descriptor matching is many small matmuls: on the shared 2-core machines a multi-threaded
+    # OpenBLAS ran them ~20x slower when the cores were busy (bench/registration_speed.py).
+    # Only effective before numpy loads (run as `pinnet ...`); otherwise leave the environment be.
+    import os
+
+    if "numpy" not in sys.modules:
+        for var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ.setdefault(var, "1")
+
+
+_DESCRIBER_HELP = "pinnet (trained network; needs weights) or fpfh (handcrafted, always available)."
+_WEIGHTS_HELP = "PinNet checkpoint (default: PINNET_WEIGHTS or pinnet/weights/pinnet-cpu.pt)."
+
+
+@app.command(epilog="Example: pinnet describe seq/velodyne/000042.bin --out 42.npz --describer fpfh")
+def describe(
+    scan: Path = typer.Argument(..., help="Scan file: .bin (KITTI), .pcd or .ply."),
+    out: Path = typer.Option(..., "--out", help="Output .npz: keypoints, descriptors, normals, scores "
+                                                "(+ covariances)."),
+    weights: Path | None = typer.Option(None, "--weights", help=_WEIGHTS_HELP),
+    describer: str = typer.Option("pinnet", "--describer", help=_DESCRIBER_HELP),
+    threads: int = typer.Option(2, "--threads", min=1, help="Threads for the describer."),
+) -> None:
+    """Describe one scan file SCAN (.bin, .pcd or .ply): keypoints with local descriptors, saliency
+    scores, normals and covariances, written to an .npz."""
+    _single_threaded_blas()
+    from pinnet.batch.describe import describe_file
+    from pinnet.batch.describers import DescriberUnavailable, make_describer
+    from pinnet.datasets import DatasetError
+
+    try:
+        info = describe_file(scan, out, make_describer(describer, weights, threads))
+    except (DescriberUnavailable, DatasetError, ValueError) as exc:
+        raise _batch_failure(exc) from None
+    print(f"wrote {info['out']}: {info['keypoints']} keypoints x {info['dim']}-d descriptors "
+          f"({describer}, {info['describe_ms']} ms)")
+
+
+@app.command("detect-loops", epilog="Example: pinnet detect-loops sim7/robot0 --out loops.jsonl --describer fpfh; "
+                                    "then: pinnet evaluate --loops loops.jsonl --gt sim7/robot0 --plot pr.png")
+def detect_loops(
+    seq: Path = typer.Argument(..., help="Sequence folder (KITTI layout, or a folder of .bin/.pcd/.ply scans). "
+                                         "Its pose file is never read."),
+    out: Path = typer.Option(..., "--out", help="JSON Lines output, one line per query frame."),
+    exclude: int = typer.Option(50, "--exclude", min=0, help="Frame i searches frames j < i - EXCLUDE."),
+    describer: str = typer.Option("pinnet", "--describer", help="pinnet, fpfh or scancontext (baseline)."),
+    weights: Path | None = typer.Option(None, "--weights", help=_WEIGHTS_HELP),
+    no_register: bool = typer.Option(False, "--no-register", help="Retrieval only: no registration, T null."),
+    shortlist: int = typer.Option(16, "--shortlist", min=1, help="Candidates re-ranked by d(P, Q) per query."),
+    threads: int = typer.Option(2, "--threads", min=1, help="Threads for the describer."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Loop-closure detection over the sequence folder SEQ (KITTI layout or a folder of scans; its
+    pose file is never read): {"query", "match", "distance", "T", "accepted"} per frame; T is
+    match-from-query from the engine's registration (GICP-refined, then verified)."""
+    _single_threaded_blas()
+    from pinnet.batch.describers import DescriberUnavailable
+    from pinnet.batch.detect_loops import DetectLoopsConfig, detect_loops as run
+    from pinnet.batch.engine import EngineConfig
+    from pinnet.datasets import DatasetError
+
+    try:
+        cfg = DetectLoopsConfig(describer=describer, weights=None if weights is None else str(weights),
+                                threads=threads,
+                                engine=EngineConfig(exclude=exclude, k_shortlist=shortlist, register=not no_register))
+        summary = run(seq, out, cfg, progress=not quiet)
+    except (DescriberUnavailable, DatasetError, ValueError) as exc:
+        raise _batch_failure(exc) from None
+    print(summary.line())
+
+
+@app.command("register-pairs", epilog="Example: pinnet register-pairs sim7/robot0 --pairs pairs.txt --out reg.jsonl "
+                                      "--describer fpfh   (pairs.txt: lines 'i j')")
+def register_pairs(
+    seq: Path = typer.Argument(..., help="Sequence folder; its pose file is never read."),
+    pairs: Path = typer.Option(..., "--pairs", help="Text file, one pair 'i j' (source, target frame) a line."),
+    out: Path = typer.Option(..., "--out", help="JSON Lines output, one line per pair."),
+    no_gicp: bool = typer.Option(False, "--no-gicp", help="Stop at the SVD pose (no GICP refinement)."),
+    describer: str = typer.Option("pinnet", "--describer", help=_DESCRIBER_HELP),
+    weights: Path | None = typer.Option(None, "--weights", help=_WEIGHTS_HELP),
+    threads: int = typer.Option(2, "--threads", min=1, help="Threads for the describer."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Register frame pairs of the sequence folder SEQ (its pose file is never read): {"source",
+    "target", "T" (target-from-source), "inlier_ratio", "gicp_error", "accepted", "time_ms"} per pair."""
+    _single_threaded_blas()
+    from pinnet.batch.describers import DescriberUnavailable
+    from pinnet.batch.register_pairs import RegisterPairsConfig, register_pairs as run
+    from pinnet.datasets import DatasetError
+
+    try:
+        cfg = RegisterPairsConfig(describer=describer, weights=None if weights is None else str(weights),
+                                  threads=threads, gicp=not no_gicp)
+        summary = run(seq, pairs, out, cfg, progress=not quiet)
+    except (DescriberUnavailable, DatasetError, ValueError) as exc:
+        raise _batch_failure(exc) from None
+    print(summary.line())
+
+
+@app.command(epilog="Examples: pinnet evaluate --loops loops.jsonl --gt sim7/robot0 --plot pr.png --json pr.json; "
+                    "pinnet evaluate --pairs reg.jsonl --gt sim7/robot0")
+def evaluate(
+    gt: Path = typer.Option(..., "--gt", help="Sequence folder with the GT poses (KITTI layout; calib.txt honoured)."),
+    loops: list[Path] = typer.Option([], "--loops", help="detect-loops results (repeat to compare methods)."),
+    pairs: Path | None = typer.Option(None, "--pairs", help="register-pairs results."),
+    exclude: int = typer.Option(50, "--exclude", min=0, help="The exclusion detect-loops ran with."),
+    radius: float = typer.Option(5.0, "--radius", help="A loop match is a TP within this many metres."),
+    plot: Path | None = typer.Option(None, "--plot", help="PR-curve PNG (loops)."),
+    json_out: Path | None = typer.Option(None, "--json", help="Write the metrics as JSON."),
+) -> None:
+    """Score results against GT: loops -> F1max, AP, PR plot (TP within 5 m); pairs -> RE, TE and
+    recall (RE < 5 deg and TE < 2 m), mean RE / TE over the successful pairs."""
+    from pinnet.batch.evaluate import evaluate_loops, evaluate_pairs, format_loops, format_pairs, write_json
+    from pinnet.datasets import DatasetError
+
+    if bool(loops) == (pairs is not None):
+        raise _batch_failure(ValueError("give either --loops or --pairs"))
+    if plot is not None and pairs is not None:
+        raise _batch_failure(ValueError("--plot draws PR curves: only with --loops"))
+    try:
+        if loops:
+            report = evaluate_loops(loops, gt, exclude=exclude, radius=radius, plot=plot)
+            text = format_loops(report)
+        else:
+            report = evaluate_pairs(pairs, gt)
+            text = format_pairs(report)
+        if json_out is not None:
+            write_json(json_out, report)
+    except (DatasetError, ValueError) as exc:
+        raise _batch_failure(exc) from None
+    print(text)
+
+
 def main() -> None:
     try:
         app()

@@ -1,0 +1,202 @@
+"""``pinnet detect-loops``: describe every frame of a sequence, query the earlier frames, and
+write one JSON line per query frame (DESIGN.md "Contracts"):
+
+    {"query": i, "match": j | null, "distance": d | null, "T": [16] | null, "accepted": bool | null}
+
+* Frame i searches j < i - exclude (the database's same-robot window), then is stored.
+* ``distance``: the paper's d(P, Q) for ``pinnet`` / ``fpfh`` (mean of the s = 256 smallest
+  local-descriptor distances), Scan Context's shift-minimised cosine distance for
+  ``scancontext``; lower = more similar. null when there is no match (no earlier frame yet,
+  or a frame without keypoints).
+* ``T``: match-from-query from the engine's registration of the best candidate
+  (:mod:`pinnet.batch.engine`), whether verification accepts it or not; null with
+  ``register=False`` and always for ``scancontext`` (it estimates a yaw, not a pose).
+* ``accepted``: the engine's verification verdict on that registration (an extra field the
+  contract's readers ignore); null when not registered. The place-recognition metrics use
+  ``distance`` only, so the PR curve is that of retrieval; a tool wanting only verified
+  loops filters on ``accepted``.
+* A frame whose scan cannot be read or described gets a line with ``match`` null and an
+  ``error`` field (a warning goes to stderr) and the run goes on; evaluation counts it as a
+  miss. The same for a registration that fails (``T`` null, ``error``).
+
+No pose file is read (:func:`pinnet.batch.scans.open_scans`).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from os import PathLike
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pinnet.batch.describers import LocalDescriber, make_describer
+from pinnet.batch.engine import EngineConfig, LoopEngine
+from pinnet.batch.jsonl import JsonLinesWriter, finite_or_none, transform_list
+from pinnet.batch.scans import open_scans
+from pinnet.batch.timing import StageTimer
+
+__all__ = ["DETECT_METHODS", "DetectLoopsConfig", "DetectLoopsSummary", "detect_loops"]
+
+DETECT_METHODS = ("pinnet", "fpfh", "scancontext")
+
+
+@dataclass(frozen=True)
+class DetectLoopsConfig:
+    describer: str = "fpfh"          # one of DETECT_METHODS
+    weights: str | None = None       # PinNet checkpoint (describer "pinnet")
+    threads: int | None = None       # describer threads (None: library default)
+    engine: EngineConfig = field(default_factory=EngineConfig)
+
+    def __post_init__(self) -> None:
+        if self.describer not in DETECT_METHODS:
+            raise ValueError(f"unknown describer {self.describer!r}; choose one of {', '.join(DETECT_METHODS)}")
+
+
+@dataclass
+class DetectLoopsSummary:
+    out: str
+    method: str
+    frames: int
+    matched: int                     # queries with a match
+    registered: int
+    accepted: int
+    timings_ms: dict[str, dict[str, float]]   # per stage: load, describe, query, register
+    per_scan_ms: float               # mean describe + query + register per frame (no disk I/O)
+    wall_s: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def line(self) -> str:
+        t = self.timings_ms
+        parts = ", ".join(f"{k} {v['median']:.1f}" for k, v in t.items() if k != "load")
+        reg = f", {self.accepted}/{self.registered} registrations accepted" if self.registered else ""
+        return (f"wrote {self.out}: {self.frames} frames, {self.matched} with a match{reg}; "
+                f"{self.method} median ms per frame: {parts}; {self.per_scan_ms:.1f} ms/scan, wall {self.wall_s:.1f} s")
+
+
+def detect_loops(sequence: str | PathLike[str], out: str | PathLike[str],
+                 config: DetectLoopsConfig = DetectLoopsConfig(), *, progress: bool = True,
+                 describer: LocalDescriber | None = None) -> DetectLoopsSummary:
+    """Run loop detection over ``sequence`` and write ``out`` (module docstring).
+
+    ``describer`` overrides ``config.describer`` / ``weights`` (e.g. one loaded network shared
+    by several runs). Raises DatasetError / DescriberUnavailable before writing anything when
+    the input or the describer is unusable.
+    """
+    seq = open_scans(sequence)
+    t_start = time.perf_counter()
+    if config.describer == "scancontext" and describer is None:
+        return _scan_context(seq, Path(out), config, progress, t_start)
+    local = describer or make_describer(config.describer, config.weights, config.threads)
+    return _local(seq, Path(out), local, config.engine, progress, t_start)
+
+
+def _bar(total: int, progress: bool, desc: str):  # noqa: ANN202
+    if not progress:
+        return None
+    from pinnet.progress import progress_bar
+
+    return progress_bar(total, desc, "scan")
+
+
+def _local(seq, out: Path, local: LocalDescriber, cfg: EngineConfig, progress: bool,  # noqa: ANN001
+           t_start: float) -> DetectLoopsSummary:
+    engine = LoopEngine(local.dim, local.max_keypoints, cfg)
+    timer = StageTimer()
+    matched = registered = accepted = 0
+    bar = _bar(len(seq), progress, f"detect-loops ({local.name})")
+    try:
+        with JsonLinesWriter(out) as writer:
+            for i in range(len(seq)):
+                try:
+                    with timer("load"):
+                        scan = seq[i]
+                    with timer("describe"):
+                        desc = local.describe(scan)
+                except ValueError as exc:        # a corrupt or empty scan: this frame only
+                    _skip(writer, i, f"cannot describe: {exc}", bar)
+                    continue
+                with timer("query"):
+                    cand = engine.best_match(i, desc)
+                T = verdict = None
+                error = None
+                if cand is not None and cfg.register:
+                    try:
+                        with timer("register"):
+                            reg = engine.register(i, desc, cand.frame_index, lambda k: scan if k == i else seq[k])
+                        T, verdict = reg.T, reg.verdict.accepted
+                        registered += 1
+                        accepted += int(verdict)
+                    except ValueError as exc:    # e.g. the match's scan became unreadable
+                        error = f"cannot register: {exc}"
+                matched += cand is not None
+                engine.add(i, desc)
+                line = {"query": i, "match": None if cand is None else cand.frame_index,
+                        "distance": None if cand is None else finite_or_none(cand.distance),
+                        "T": transform_list(T), "accepted": verdict}
+                if error is not None:
+                    line["error"] = error
+                writer.write(line)
+                if bar is not None:
+                    bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    return _summary(out, local.name, len(seq), matched, registered, accepted, timer, t_start,
+                    ("describe", "query", "register"))
+
+
+def _skip(writer: JsonLinesWriter, frame: int, why: str, bar) -> None:  # noqa: ANN001
+    """A frame that cannot be described gets no prediction (evaluation counts it as a miss);
+    the run goes on."""
+    print(f"warning: frame {frame}: {why}", file=sys.stderr)
+    writer.write({"query": frame, "match": None, "distance": None, "T": None, "accepted": None, "error": why})
+    if bar is not None:
+        bar.update(1)
+
+
+def _scan_context(seq, out: Path, config: DetectLoopsConfig, progress: bool,  # noqa: ANN001
+                  t_start: float) -> DetectLoopsSummary:
+    from pinnet.baselines.scancontext import ScanContext, ScanContextConfig
+
+    sc = ScanContext(ScanContextConfig(exclude=config.engine.exclude))
+    timer = StageTimer()
+    matched = 0
+    bar = _bar(len(seq), progress, "detect-loops (scancontext)")
+    try:
+        with JsonLinesWriter(out) as writer:
+            for i in range(len(seq)):
+                try:
+                    with timer("load"):
+                        scan = seq[i]
+                    with timer("describe"):
+                        desc = sc.describe(scan)
+                except ValueError as exc:
+                    _skip(writer, i, f"cannot describe: {exc}", bar)
+                    sc.add(np.zeros((sc.config.rings, sc.config.sectors)))  # keeps index == frame; never close
+                    continue
+                with timer("query"):
+                    match, distance, _yaw = sc.query(desc)
+                sc.add(desc)
+                matched += match is not None
+                writer.write({"query": i, "match": match, "distance": None if match is None else
+                              finite_or_none(distance), "T": None, "accepted": None})
+                if bar is not None:
+                    bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    return _summary(out, "scancontext", len(seq), matched, 0, 0, timer, t_start, ("describe", "query"))
+
+
+def _summary(out: Path, method: str, frames: int, matched: int, registered: int, accepted: int,
+             timer: StageTimer, t_start: float, compute_stages: tuple[str, ...]) -> DetectLoopsSummary:
+    t = timer.summary()
+    per_scan = sum(t[s]["total"] for s in compute_stages if s in t) / max(frames, 1)
+    return DetectLoopsSummary(str(out), method, frames, matched, registered, accepted, t, round(per_scan, 2),
+                              round(time.perf_counter() - t_start, 2))

@@ -1,0 +1,145 @@
+"""The loop-closure engine as the batch tools run it over one sequence: a descriptor database
+(global-key shortlist, then the paper's d(P, Q)), and registration + verification of the best
+candidate.
+
+Database configuration without trained codebooks
+    The database's default (OPQ + PQ codes, whitened global keys) must be fitted on training
+    keyframes of the describer, and no fitted state ships yet (none exists for FPFH, nor for
+    an untrained or freshly trained PinNet). So the batch tools use the fitting-free
+    configuration of :func:`database_config`: fp16 descriptors (the wire format of the fleet
+    contract, so d(P, Q) is the paper's up to fp16 rounding), fp32 keypoints, fp16 scores, and
+    an un-whitened saliency-weighted mean key searched exactly (fp32 flat index). It works for
+    any descriptor dimension (FPFH's 33, PinNet's 256), so no exact-search fallback is needed.
+    Candidates are re-ranked 8 at a time (``rerank_batch``): with FPFH's 1000 x 1000 pairs per
+    candidate, 16 candidates took 120 ms in batches of 8 against 190 ms in one batch of 32
+    (smaller temporaries; measured on the shared 2-core machine, single-threaded).
+
+Registration
+    The best candidate is registered with the engine's default :class:`RegistrationConfig`
+    (mutual matches, consistency clique, SVD, GICP) from the query's full description to the
+    stored (capped, fp16) description of the match, on dense clouds prepared from the scans
+    (``GicpConfig().voxel``); then :func:`~pinnet.registration.verify`. The match's cloud is
+    rebuilt from its scan on disk (a small LRU cache keeps recent ones): keeping a prepared
+    cloud per frame would cost ~2 MB each.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pinnet.description import Description
+from pinnet.registration import (
+    PreparedCloud,
+    RegistrationConfig,
+    RegistrationResult,
+    Verdict,
+    VerificationConfig,
+    prepare_cloud,
+    register,
+    verify,
+)
+from pinnet.retrieval import Candidate, DatabaseConfig, DescriptorDatabase
+from pinnet.retrieval.compression import CompressionConfig
+from pinnet.retrieval.global_key import GlobalKeyConfig
+from pinnet.retrieval.index import IndexConfig
+
+__all__ = ["EngineConfig", "LoopEngine", "Registered", "database_config"]
+
+ROBOT = "seq"  # one sequence = one robot in the database's filters
+
+
+@dataclass(frozen=True)
+class EngineConfig:
+    exclude: int = 50               # frame i searches j < i - exclude
+    # Rows re-ranked by d(P, Q) per query. Measured with FPFH (1000 keypoints) on the simulated
+    # HDL-64 town sequence of *validation* world 111 (600 frames, 129 revisit queries), F1max /
+    # AP / median query ms: 4: 0.195 / 0.045 / 19, 8: 0.210 / 0.048 / 34, 16: 0.219 / 0.064 /
+    # 120, 32: 0.212 / 0.064 / 287 (a 384-keypoint cap instead: F1max 0.10-0.13). So 16, the
+    # database's own default.
+    k_shortlist: int = 16
+    register: bool = True
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    verification: VerificationConfig = field(default_factory=VerificationConfig)
+    cloud_cache: int = 16           # prepared clouds kept (LRU) for repeated matches
+    query_threads: int | None = 1   # torch / faiss threads inside a query (small kernels)
+
+    def __post_init__(self) -> None:
+        if self.exclude < 0 or self.k_shortlist < 1 or self.cloud_cache < 1:
+            raise ValueError("exclude must be >= 0, k_shortlist and cloud_cache >= 1")
+
+
+def database_config(max_keypoints: int, config: EngineConfig = EngineConfig()) -> DatabaseConfig:
+    """The fitting-free database configuration (module docstring)."""
+    return DatabaseConfig(
+        exclude_window=config.exclude,
+        k_shortlist=config.k_shortlist,
+        rerank_batch=8,
+        query_threads=config.query_threads,
+        compression=CompressionConfig(max_keypoints=max_keypoints, descriptors="fp16", error_correction=False,
+                                      keypoints="fp32", scores="fp16"),
+        global_key=GlobalKeyConfig(whiten=False),
+        index=IndexConfig(flat="fp32"),
+    )
+
+
+@dataclass(frozen=True)
+class Registered:
+    """The registration of a query against its match: ``T`` is match-from-query."""
+
+    result: RegistrationResult
+    verdict: Verdict
+
+    @property
+    def T(self) -> np.ndarray:  # noqa: N802 - the contract's name
+        return self.result.T
+
+
+class LoopEngine:
+    """Database + registration over the frames of one sequence (frame index = key id)."""
+
+    def __init__(self, dim: int, max_keypoints: int, config: EngineConfig = EngineConfig()) -> None:
+        self.config = config
+        self.database = DescriptorDatabase(dim, database_config(max_keypoints, config))
+        self._clouds: OrderedDict[int, PreparedCloud] = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self.database)
+
+    def add(self, frame: int, description: Description) -> bool:
+        """Store a frame; False (and nothing stored) when it has no keypoints."""
+        if len(description) == 0:
+            return False
+        self.database.add(frame, ROBOT, frame, description)
+        return True
+
+    def best_match(self, frame: int, description: Description) -> Candidate | None:
+        """The stored frame j < frame - exclude nearest by d(P, Q), or None."""
+        if len(description) == 0:
+            return None
+        found = self.database.query(description, robot=ROBOT, frame_index=frame, top=1,
+                                    exclude=self.config.exclude)
+        return found[0] if found else None
+
+    def cloud(self, frame: int, load_scan: Callable[[int], np.ndarray]) -> PreparedCloud:
+        """The prepared dense cloud of a frame, from the LRU cache or built from its scan."""
+        if frame in self._clouds:
+            self._clouds.move_to_end(frame)
+            return self._clouds[frame]
+        gicp = self.config.registration.gicp
+        cloud = prepare_cloud(load_scan(frame), gicp.voxel, gicp.num_neighbors, gicp.num_threads)
+        self._clouds[frame] = cloud
+        while len(self._clouds) > self.config.cloud_cache:
+            self._clouds.popitem(last=False)
+        return cloud
+
+    def register(self, query_frame: int, query: Description, match_frame: int,
+                 load_scan: Callable[[int], np.ndarray]) -> Registered:
+        """Register the query onto a stored match (its stored description) and verify it."""
+        target = self.database.description(match_frame)
+        result = register(query, target, self.cloud(query_frame, load_scan), self.cloud(match_frame, load_scan),
+                          self.config.registration)
+        return Registered(result, verify(result, self.config.verification))

@@ -1,0 +1,142 @@
+"""``pinnet register-pairs``: register listed frame pairs of a sequence with the engine's
+registration and write one JSON line per pair (DESIGN.md "Contracts"):
+
+    {"source": i, "target": j, "T": [16], "inlier_ratio": r, "gicp_error": chi2 | null,
+     "accepted": bool, "time_ms": t}
+
+* ``T`` maps source points into the target frame (target-from-source): descriptor
+  correspondences (mutual matches) -> consistency clique -> SVD -> GICP on the dense clouds
+  (:func:`pinnet.registration.register`, default :class:`RegistrationConfig`).
+* ``inlier_ratio``: fraction of the source's structure voxels with a target voxel within
+  0.5 m after ``T``; ``gicp_error``: chi^2 of the GICP correction; ``accepted``:
+  :func:`pinnet.registration.verify`.
+* ``gicp=False`` (``--no-gicp``): ``T`` is the SVD (+ clique) pose; the inlier ratio is
+  measured at that pose, ``gicp_error`` is null, and ``accepted`` applies the inlier-ratio and
+  correspondence checks only.
+* ``time_ms``: the registration of the pair (matching, robust SVD, GICP, checks), not the
+  description of its scans nor the preparation of their clouds -- a frame is described and
+  prepared once however many pairs use it (those costs are in the run summary).
+
+No pose file is read.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from os import PathLike
+from typing import Any
+
+from pinnet.batch.describers import LocalDescriber, make_describer
+from pinnet.batch.jsonl import JsonLinesWriter, finite_or_none, transform_list
+from pinnet.batch.scans import open_scans, read_pairs
+from pinnet.batch.timing import StageTimer
+from pinnet.registration import (
+    RegistrationConfig,
+    VerificationConfig,
+    coarse_align,
+    inlier_ratio,
+    prepare_cloud,
+    refine,
+    verify,
+)
+
+__all__ = ["RegisterPairsConfig", "RegisterPairsSummary", "register_pairs"]
+
+
+@dataclass(frozen=True)
+class RegisterPairsConfig:
+    describer: str = "fpfh"          # pinnet | fpfh
+    weights: str | None = None
+    threads: int | None = None
+    gicp: bool = True
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    verification: VerificationConfig = field(default_factory=VerificationConfig)
+
+
+@dataclass
+class RegisterPairsSummary:
+    out: str
+    pairs: int
+    accepted: int
+    timings_ms: dict[str, dict[str, float]]   # describe / prepare per frame, register per pair
+    wall_s: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def line(self) -> str:
+        t = self.timings_ms
+        parts = ", ".join(f"{k} {v['median']:.1f}" for k, v in t.items() if k != "load")
+        return (f"wrote {self.out}: {self.pairs} pairs, {self.accepted} accepted; median ms: {parts}; "
+                f"wall {self.wall_s:.1f} s")
+
+
+def register_pairs(sequence: str | PathLike[str], pairs: str | PathLike[str], out: str | PathLike[str],
+                   config: RegisterPairsConfig = RegisterPairsConfig(), *, progress: bool = True,
+                   describer: LocalDescriber | None = None) -> RegisterPairsSummary:
+    """Register every pair of the ``pairs`` file and write ``out`` (module docstring)."""
+    t_start = time.perf_counter()
+    seq = open_scans(sequence)
+    todo = read_pairs(pairs, len(seq))                      # bad input fails before any work
+    local = describer or make_describer(config.describer, config.weights, config.threads)
+    reg_cfg = config.registration
+    timer = StageTimer()
+    # Each frame once (pairs often share frames); freed after its last use.
+    last_use: dict[int, int] = {}
+    for k, (i, j) in enumerate(todo):
+        last_use[i] = last_use[j] = k
+    frames: dict[int, tuple] = {}
+
+    def frame(index: int) -> tuple:
+        if index not in frames:
+            with timer("load"):
+                scan = seq[index]
+            with timer("describe"):
+                desc = local.describe(scan)
+            with timer("prepare"):
+                g = reg_cfg.gicp
+                cloud = prepare_cloud(scan, g.voxel, g.num_neighbors, g.num_threads)
+            frames[index] = (desc, cloud)
+        return frames[index]
+
+    accepted = 0
+    bar = None
+    if progress:
+        from pinnet.progress import progress_bar
+
+        bar = progress_bar(len(todo), "register-pairs", "pair")
+    try:
+        with JsonLinesWriter(out) as writer:
+            for k, (i, j) in enumerate(todo):
+                (src, src_cloud), (tgt, tgt_cloud) = frame(i), frame(j)
+                t0 = time.perf_counter()
+                coarse = coarse_align(src, tgt, reg_cfg)
+                if config.gicp:
+                    result = refine(coarse, src_cloud, tgt_cloud, reg_cfg)
+                    verdict = verify(result, config.verification)
+                    T, ratio, chi2, ok = result.T, result.inlier_ratio, result.gicp_error, verdict.accepted
+                else:
+                    T = coarse.T
+                    ratio = inlier_ratio(src_cloud, tgt_cloud, T, reg_cfg.inlier_radius, True,
+                                         reg_cfg.gicp.num_threads)
+                    v = config.verification
+                    chi2 = None
+                    ok = bool(ratio >= v.min_inlier_ratio and coarse.fit.ok
+                              and coarse.fit.num_inliers >= v.min_correspondence_inliers)
+                ms = (time.perf_counter() - t0) * 1e3
+                timer.add("register", ms)
+                accepted += int(ok)
+                writer.write({"source": i, "target": j, "T": transform_list(T),
+                              "inlier_ratio": finite_or_none(ratio), "gicp_error": finite_or_none(chi2),
+                              "accepted": bool(ok), "time_ms": round(ms, 3)})
+                for f in {i, j}:
+                    if last_use[f] == k:
+                        frames.pop(f, None)
+                if bar is not None:
+                    bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    return RegisterPairsSummary(str(out), len(todo), accepted, timer.summary(),
+                                round(time.perf_counter() - t_start, 2))

@@ -1,0 +1,124 @@
+"""`pinnet detect-loops` (FPFH + the engine) on a short simulated sequence with planted
+revisits: it finds them with a correct T, writes the contract's JSON Lines, and never parses
+the sequence's pose file (the fixture's poses.txt is garbage)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from pinnet.cli import app
+from pinnet.evaluation import read_loop_results, registration_errors
+
+EXCLUDE = 10
+
+
+@pytest.fixture(scope="module")
+def fpfh_loops(revisit_sequence, tmp_path_factory):
+    out = tmp_path_factory.mktemp("detect") / "loops.jsonl"
+    res = CliRunner().invoke(app, ["detect-loops", str(revisit_sequence.seq), "--out", str(out), "--describer", "fpfh",
+                                   "--exclude", str(EXCLUDE), "--quiet", "--threads", "1"])
+    assert res.exit_code == 0, res.output
+    return out, res.output
+
+
+@pytest.mark.timeout(120)
+def test_planted_revisits_are_found_and_registered(revisit_sequence, fpfh_loops):
+    out, _ = fpfh_loops
+    by_query = {r.query: r for r in read_loop_results(out)}
+    P = revisit_sequence.poses
+    for query, base in revisit_sequence.planted.items():
+        r = by_query[query]
+        # the planted base frame or a neighbour (frames are 3-6 m apart, so a neighbour of the
+        # base may lie just beyond the 5 m TP radius yet overlap the query as much)
+        assert r.match is not None and abs(r.match - base) <= 1, (query, base, r.match)
+        # T is match-from-query
+        re, te = registration_errors(r.T, np.linalg.inv(P[r.match]) @ P[query])
+        assert re[0] < 1.0 and te[0] < 0.2, (query, r.match, re, te)
+
+
+def test_every_frame_gets_one_line_in_the_contract_schema(revisit_sequence, fpfh_loops):
+    out, _ = fpfh_loops
+    lines = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [d["query"] for d in lines] == list(range(len(revisit_sequence.poses)))
+    for d in lines:
+        assert set(d) == {"query", "match", "distance", "T", "accepted"}
+        i = d["query"]
+        if i <= EXCLUDE:              # nothing searchable yet
+            assert d["match"] is None and d["distance"] is None and d["T"] is None and d["accepted"] is None
+            continue
+        assert isinstance(d["match"], int) and 0 <= d["match"] < i - EXCLUDE
+        assert isinstance(d["distance"], float) and d["distance"] >= 0
+        assert len(d["T"]) == 16 and d["T"][12:] == [0.0, 0.0, 0.0, 1.0]
+        assert isinstance(d["accepted"], bool)
+    accepted = [d for d in lines if d["accepted"]]
+    assert accepted, "verification accepted nothing"
+    # every accepted loop is a real one (within 5 m under GT)
+    P = revisit_sequence.poses
+    for d in accepted:
+        assert np.linalg.norm(P[d["query"], :3, 3] - P[d["match"], :3, 3]) < 6.0, d["query"]
+
+
+def test_no_register_leaves_T_null_and_scancontext_runs(revisit_sequence, tmp_path):
+    runner = CliRunner()
+    for extra in (["--describer", "fpfh", "--no-register"], ["--describer", "scancontext"]):
+        out = tmp_path / f"{extra[1]}.jsonl"
+        res = runner.invoke(app, ["detect-loops", str(revisit_sequence.seq), "--out", str(out), "--exclude",
+                                  str(EXCLUDE), "--quiet", *extra])
+        assert res.exit_code == 0, res.output
+        results = read_loop_results(out)
+        assert len(results) == len(revisit_sequence.poses)
+        assert all(r.T is None for r in results)
+        assert all(r.match is not None for r in results if r.query > EXCLUDE)
+
+
+@pytest.mark.timeout(120)
+def test_pinnet_weights_given_with_weights_run_the_engine(revisit_sequence, tmp_path, one_torch_thread):
+    from pinnet.model import PinNet, PinNetConfig
+
+    weights = PinNet.from_config(PinNetConfig.preset("tiny"), seed=0).save(tmp_path / "tiny.pt")
+    out = tmp_path / "loops.jsonl"
+    res = CliRunner().invoke(app, ["detect-loops", str(revisit_sequence.seq), "--out", str(out), "--weights",
+                                   str(weights), "--exclude", str(EXCLUDE), "--no-register", "--quiet",
+                                   "--threads", "1"])
+    assert res.exit_code == 0, res.output
+    results = read_loop_results(out)
+    assert [r.query for r in results] == list(range(len(revisit_sequence.poses)))
+    for r in results:
+        if r.query > EXCLUDE:   # the 32-d descriptors go through the same fitting-free database
+            assert r.match is not None and r.match < r.query - EXCLUDE and np.isfinite(r.distance)
+
+
+def test_a_corrupt_scan_costs_only_its_own_frame(revisit_sequence, tmp_path):
+    # a plain folder of .bin scans (the non-KITTI layout), frame 7 truncated
+    folder = tmp_path / "scans"
+    folder.mkdir()
+    for k in range(16):
+        (folder / f"{k:06d}.bin").symlink_to(revisit_sequence.seq / "velodyne" / f"{k:06d}.bin")
+    (folder / "000007.bin").unlink()
+    (folder / "000007.bin").write_bytes(b"\x00" * 20)
+    for method in ("fpfh", "scancontext"):
+        out = tmp_path / f"{method}.jsonl"
+        res = CliRunner().invoke(app, ["detect-loops", str(folder), "--out", str(out), "--describer", method,
+                                       "--exclude", "3", "--no-register", "--quiet"])
+        assert res.exit_code == 0, res.output
+        assert "frame 7" in res.output and "000007.bin" in res.output
+        lines = [json.loads(line) for line in out.read_text().splitlines()]
+        assert [d["query"] for d in lines] == list(range(16))
+        assert lines[7]["match"] is None and "000007.bin" in lines[7]["error"]
+        for d in lines[4:]:
+            if d["query"] != 7:
+                assert "error" not in d and d["match"] is not None and d["match"] < d["query"] - 3
+        assert all(d["match"] != 7 for d in lines)
+
+
+def test_missing_weights_fail_clearly_before_writing(revisit_sequence, tmp_path):
+    out = tmp_path / "loops.jsonl"
+    res = CliRunner().invoke(app, ["detect-loops", str(revisit_sequence.seq), "--out", str(out), "--describer",
+                                   "pinnet", "--weights", str(tmp_path / "missing.pt"), "--quiet"])
+    assert res.exit_code == 2
+    assert "--describer fpfh" in res.output and "missing.pt" in res.output
+    assert not out.exists() and not (tmp_path / "loops.jsonl.partial").exists()

@@ -1,0 +1,58 @@
+"""`pinnet register-pairs`: T (target-from-source) close to GT for a consecutive pair and a
+planted revisit, with and without GICP; bad pair lists fail before any work."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from pinnet.cli import app
+from pinnet.evaluation import read_pair_results, registration_errors
+
+FIELDS = {"source", "target", "T", "inlier_ratio", "gicp_error", "accepted", "time_ms"}
+
+
+def _run(seq, pairs, out, *extra):
+    return CliRunner().invoke(app, ["register-pairs", str(seq), "--pairs", str(pairs), "--out", str(out),
+                                    "--describer", "fpfh", "--quiet", "--threads", "1", *extra])
+
+
+@pytest.fixture(scope="module")
+def pair_file(revisit_sequence, tmp_path_factory):
+    path = tmp_path_factory.mktemp("pairs") / "pairs.txt"
+    # a consecutive pair (~3.5 m apart), and planted revisit -> its base frame
+    path.write_text("# source target\n5 6\n\n30 3\n")
+    return path
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("gicp", [True, False], ids=["gicp", "no-gicp"])
+def test_T_is_close_to_ground_truth(revisit_sequence, pair_file, tmp_path, gicp):
+    out = tmp_path / "reg.jsonl"
+    res = _run(revisit_sequence.seq, pair_file, out, *([] if gicp else ["--no-gicp"]))
+    assert res.exit_code == 0, res.output
+    lines = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [(d["source"], d["target"]) for d in lines] == [(5, 6), (30, 3)]
+    for d in lines:
+        assert set(d) == FIELDS
+        assert (d["gicp_error"] is None) == (not gicp)
+        assert 0.0 <= d["inlier_ratio"] <= 1.0 and d["time_ms"] > 0
+    P = revisit_sequence.poses
+    for r in read_pair_results(out):
+        re, te = registration_errors(r.T, np.linalg.inv(P[r.target]) @ P[r.source])
+        # GICP refines to centimetres; the SVD pose on 0.5 m FPFH keypoints is coarser
+        assert re[0] < (0.5 if gicp else 3.0) and te[0] < (0.05 if gicp else 0.5), (r.source, r.target, re, te)
+        assert r.extra["accepted"] is True
+
+
+def test_malformed_pair_list_fails_before_any_work(revisit_sequence, tmp_path):
+    bad = tmp_path / "pairs.txt"
+    out = tmp_path / "reg.jsonl"
+    for text, message in (("5 6\n7\n", "line 2"), ("5 6\n1 999\n", "999"), ("\n# nothing\n", "no pairs")):
+        bad.write_text(text)
+        res = _run(revisit_sequence.seq, bad, out)
+        assert res.exit_code == 2 and message in res.output, res.output
+        assert not out.exists()
