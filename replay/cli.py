@@ -26,6 +26,8 @@ def replay(
                                                                  "odometry instead of KISS-ICP."),
     describer: str = typer.Option("fpfh", "--describer", help="pinnet or fpfh."),
     frames: str | None = typer.Option(None, "--frames", help="Replay frames A:B of every sequence."),
+    keyframe_distance: float = typer.Option(3.0, "--keyframe-distance", min=0.1,
+                                            help="Keyframe spacing (m) given to every agent."),
     evaluate: bool = typer.Option(False, "--evaluate", help="Afterwards, compare with each sequence's poses.txt "
                                                             "(never read during the run)."),
     fleet: str = typer.Option("replay", "--fleet"),
@@ -44,7 +46,8 @@ def replay(
         raise typer.BadParameter(f"{mcap} does not exist", param_hint="--mcap")
     try:
         cfg = ReplayConfig(out=out, sequences=tuple(sequences), mcap=mcap, rate=rate, odometry=odometry,
-                           describer=describer, frames=frames, evaluate=evaluate, fleet=fleet, timeout_s=timeout)
+                           describer=describer, frames=frames, keyframe_distance=keyframe_distance,
+                           evaluate=evaluate, fleet=fleet, timeout_s=timeout)
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
     try:

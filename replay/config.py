@@ -17,6 +17,11 @@ class ReplayConfig:
     odometry: str | None = None            # file NAME inside each sequence used as its odometry
     evaluate: bool = False                 # read each sequence's poses.txt for ATE (never used by the run)
     frames: str | None = None              # "A:B" slice of every sequence
+    # Keyframe spacing given to every agent. One server worker verifies every keyframe of the
+    # whole fleet (~0.5-1 s each on 2 shared cores), so the replay spaces them 3 m apart (the
+    # agent's own default, 1.5 m, suits a server with its own machine); 64-beam scans overlap
+    # far more than that.
+    keyframe_distance: float = 3.0
     settle_s: float = 4.0                  # graph unchanged this long after the last keyframe -> done
     timeout_s: float = 3600.0              # give up (with what is there) after this long
     port: int | None = None                # server's loopback port; None: a free one

@@ -45,7 +45,7 @@ class Child:
             raise ReplayError(f"{self.name} exited with code {code}; last lines of {self.log}:\n{self.tail()}")
 
 
-def start(name: str, module: str, args: list[str], log_dir: Path) -> Child:
+def start(name: str, module: str, args: list[str], log_dir: Path, niceness: int = 0) -> Child:
     log_dir.mkdir(parents=True, exist_ok=True)
     log = log_dir / f"{name}.log"
     env = dict(os.environ)
@@ -55,7 +55,8 @@ def start(name: str, module: str, args: list[str], log_dir: Path) -> Child:
     env.setdefault("PYTHONUNBUFFERED", "1")
     with log.open("wb") as f:
         proc = subprocess.Popen([sys.executable, "-m", module, *args], stdout=f, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, env=env)
+                                stdin=subprocess.DEVNULL, env=env,
+                                preexec_fn=(lambda: os.nice(niceness)) if niceness else None)
     return Child(name, proc, log)
 
 

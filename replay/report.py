@@ -129,6 +129,10 @@ def summary_lines(report: dict) -> list[str]:
     b = report["bytes"]
     lines.append(f"  keyframes on the wire: {b['keyframe_total'] / 1e6:.2f} MB, {b['per_keyframe']:.0f} B per keyframe, "
                  f"{b['per_robot_minute'] / 1e6:.2f} MB per robot-minute")
+    lat = report.get("latency") or {}
+    if lat:
+        lines.append(f"  keyframe -> map update latency p50 {lat['p50_s']:.2f} s, p99 {lat['p99_s']:.2f} s; "
+                     f"server throughput {lat['throughput_keyframes_per_s']:.2f} keyframes/s")
     ev = report.get("evaluation")
     if ev:
         lines.append(f"  joint ATE after one SE(3) alignment: {ev['joint_ate_rmse_m']:.3f} m "

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -14,6 +15,9 @@ from replay.config import ReplayConfig
 from replay.processes import Child, ReplayError, free_port, start, stop
 from replay.report import evaluate, ground_truth, loop_record, plot_map, summary_lines, write_loops, write_poses
 from replay.watch import FleetWatch
+
+
+AGENT_NICENESS = 5
 
 
 def _say(msg: str) -> None:
@@ -36,7 +40,8 @@ def _agent_args(cfg: ReplayConfig, robot: str, seq: Path, endpoint: str) -> list
     args = ["--fleet", cfg.fleet, "--robot", robot, "--source", f"kitti:{seq}", "--mode", "client",
             "--connect", endpoint,
             "--rate", cfg.rate, "--describer", cfg.describer, "--outbox", str(cfg.out / "outbox" / robot),
-            "--trajectory-out", str(cfg.out / "agents"), "--quiet"]
+            "--trajectory-out", str(cfg.out / "agents"), "--quiet",
+            "--keyframe-distance", str(cfg.keyframe_distance)]
     if cfg.odometry:
         odo = seq / cfg.odometry
         if not odo.is_file():
@@ -51,6 +56,10 @@ def run_replay(cfg: ReplayConfig) -> dict:
     t0 = time.monotonic()
     out = cfg.out
     out.mkdir(parents=True, exist_ok=True)
+    # A replay starts from nothing: an agent resumes any outbox it finds (that is what makes it
+    # lose nothing across restarts), so a second replay into the same folder must not find one.
+    for stale in ("outbox", "agents", "server"):
+        shutil.rmtree(out / stale, ignore_errors=True)
     port = cfg.port or free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     logs = out / "logs"
@@ -70,7 +79,11 @@ def run_replay(cfg: ReplayConfig) -> dict:
         _wait_for_server(watch, server)
         robots = cfg.robots
         for robot, seq in zip(robots, cfg.sequences):
-            children.append(start(f"agent-{robot}", "agents", _agent_args(cfg, robot, Path(seq), endpoint), logs))
+            # On real robots each agent has its own CPU; here they share the server's. At --rate max
+            # they would out-compete the one server worker (and gain nothing: their outboxes just
+            # grow), so they run at a lower priority and the server keeps up as it would alone.
+            children.append(start(f"agent-{robot}", "agents", _agent_args(cfg, robot, Path(seq), endpoint), logs,
+                                  niceness=AGENT_NICENESS))
         _say(f"replay: map server and {len(robots)} agents running on {endpoint}; logs in {logs}")
 
         def check() -> None:
@@ -141,9 +154,11 @@ def _write_outputs(cfg: ReplayConfig, snap, status: dict, codes: dict, settled: 
         "bytes": {"keyframe_total": int(sum(kf_bytes.values())),
                   "per_keyframe": float(sum(kf_bytes.values()) / max(n_kf, 1)),
                   "per_robot_minute": float(sum(kf_bytes.values()) / minutes) if minutes > 0 else 0.0},
+        "latency": _latency(snap),
         "rejected_messages": status.get("rejected_messages", {}),
         "settled": settled, "exit_codes": codes, "wall_s": round(wall_s, 1),
-        "config": {"describer": cfg.describer, "rate": cfg.rate, "odometry": cfg.odometry or "kiss-icp",
+        "config": {"describer": cfg.describer, "rate": cfg.rate, "keyframe_distance_m": cfg.keyframe_distance,
+                   "odometry": cfg.odometry or "kiss-icp",
                    "sequences": [str(s) for s in cfg.sequences], "mcap": str(cfg.mcap) if cfg.mcap else None},
     }
     gt_aligned = None
@@ -163,3 +178,18 @@ def _write_outputs(cfg: ReplayConfig, snap, status: dict, codes: dict, settled: 
     print(f"  outputs: {out}/poses/, loops.jsonl, run.mcap, report.json, map.png")
     return report
 
+
+
+def _latency(snap) -> dict:
+    """Keyframe-to-map-update latency (first copy on the wire -> first map update carrying its
+    pose) and the server's throughput while keyframes were arriving (at --rate max the agents
+    produce faster than one server worker takes them, so this is the server's rate)."""
+    lat = np.array(sorted(snap.latency_s.values()))
+    if len(lat) == 0:
+        return {}
+    seen = np.array(sorted(snap.first_seen.values()))
+    done = np.array([snap.first_seen[k] + v for k, v in snap.latency_s.items()])
+    span = float(done.max() - seen.min())
+    return {"keyframes": int(len(lat)), "p50_s": float(np.percentile(lat, 50)), "p90_s": float(np.percentile(lat, 90)),
+            "p99_s": float(np.percentile(lat, 99)), "max_s": float(lat.max()),
+            "throughput_keyframes_per_s": float(len(lat) / span) if span > 0 else float("nan")}

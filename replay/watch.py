@@ -37,6 +37,10 @@ class Observed:
     robot_status: dict[str, protocol.RobotStatus] = field(default_factory=dict)
     keyframe_bytes: dict[str, dict[int, int]] = field(default_factory=dict)  # robot -> seq -> bytes (last copy)
     keyframe_resends: dict[str, int] = field(default_factory=dict)
+    # keyframe-to-map-update latency: first time each (robot, seq) was seen on the wire, and
+    # the seconds until the first map update that carries its optimised pose
+    first_seen: dict[tuple[str, int], float] = field(default_factory=dict)
+    latency_s: dict[tuple[str, int], float] = field(default_factory=dict)
 
 
 class FleetWatch:
@@ -62,10 +66,16 @@ class FleetWatch:
             return None  # the server counts bad messages; an observer just ignores them
 
     def _on_update(self, sample) -> None:
+        now = time.monotonic()
         msg = self._decoded(sample, "MapUpdate")
         if msg is not None:
             with self._lock:
                 self.seen.map_update = msg
+                for robot, kp in msg.keyframe_poses.items():
+                    for seq in kp.seqs.tolist():
+                        key = (robot, int(seq))
+                        if key not in self.seen.latency_s and key in self.seen.first_seen:
+                            self.seen.latency_s[key] = now - self.seen.first_seen[key]
 
     def _on_loop(self, sample) -> None:
         msg = self._decoded(sample, "AcceptedLoop")
@@ -90,7 +100,9 @@ class FleetWatch:
         if parsed is None or parsed.robot is None or parsed.seq is None:
             return
         n = len(sample.payload.to_bytes())
+        now = time.monotonic()
         with self._lock:
+            self.seen.first_seen.setdefault((parsed.robot, parsed.seq), now)
             per = self.seen.keyframe_bytes.setdefault(parsed.robot, {})
             if parsed.seq in per:
                 self.seen.keyframe_resends[parsed.robot] = self.seen.keyframe_resends.get(parsed.robot, 0) + 1
@@ -110,7 +122,8 @@ class FleetWatch:
         with self._lock:
             return Observed(self.seen.map_update, list(self.seen.loops), dict(self.seen.robot_status),
                             {r: dict(v) for r, v in self.seen.keyframe_bytes.items()},
-                            dict(self.seen.keyframe_resends))
+                            dict(self.seen.keyframe_resends), dict(self.seen.first_seen),
+                            dict(self.seen.latency_s))
 
     def wait_until_settled(self, robots: list[str], settle_s: float, timeout_s: float,
                            check_processes: Callable[[], None], on_progress: Callable[[dict], None] | None = None,

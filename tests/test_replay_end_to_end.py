@@ -52,7 +52,7 @@ def replayed(two_robot_sequences, tmp_path_factory):
     root, gt = two_robot_sequences
     out = tmp_path_factory.mktemp("replay_out")
     cfg = ReplayConfig(out=out, sequences=(root / "a", root / "b"), rate="max", describer="fpfh",
-                       evaluate=True, timeout_s=240.0, settle_s=3.0)
+                       evaluate=True, timeout_s=240.0, settle_s=3.0, keyframe_distance=2.0)
     report = run_replay(cfg)
     return out, report, gt
 
