@@ -54,6 +54,9 @@ def serve(
     status_every: float = typer.Option(10.0, "--status-every", help="Seconds between status lines on stderr "
                                                                      "(0: none)."),
     log_level: str = typer.Option("INFO", "--log-level", help="DEBUG, INFO, WARNING or ERROR."),
+    zenoh_settings: list[str] = typer.Option([], "--zenoh", help="Extra Zenoh setting KEY=JSON5 (repeatable), e.g. "
+                                             "'transport/auth/usrpwd/dictionary_file=\"users.txt\"' or "
+                                             "'transport/link/tls/listen_certificate=\"server.pem\"'."),
 ) -> None:
     """Serve the fleet's map until SIGTERM / SIGINT."""
     logging.basicConfig(level=getattr(logging, log_level.upper(), logging.INFO), stream=sys.stderr,
@@ -66,11 +69,17 @@ def serve(
         raise typer.BadParameter(f"--mode must be peer, router or client, got {mode!r}")
     if not listen and mode != "client":
         listen = ["tcp/127.0.0.1:7447"]
+    extra = []
+    for item in zenoh_settings:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip() or not value.strip():
+            raise typer.BadParameter(f"--zenoh takes KEY=JSON5, got {item!r}")
+        extra.append((key.strip(), value.strip()))
     try:
         loops = LoopConfig.for_describer(describer, describer_dim, exclude=exclude)
         config = ServerConfig(fleet=fleet, record=record, out=out, resume=resume, overwrite=overwrite,
                               zenoh=ZenohConfig(mode=mode, listen=tuple(listen), connect=tuple(connect),  # type: ignore[arg-type]
-                                                multicast_scouting=multicast),
+                                                multicast_scouting=multicast, extra=tuple(extra)),
                               scan_timeout_s=scan_timeout, loops=loops,
                               recorder=RecorderConfig(fsync=fsync, compression=compression),  # type: ignore[arg-type]
                               progress=True)

@@ -139,6 +139,10 @@ def _write_outputs(cfg: ReplayConfig, snap, status: dict, codes: dict, settled: 
             line_of[robot] = {int(s): i for i, s in enumerate(kp.seqs)}
     write_poses(out, poses)
     loops = [loop_record(lp, frame_of) for lp in snap.loops]
+    if cfg.mcap is not None:
+        # a rebuilt run publishes no AcceptedLoop (its loops were decided when it was recorded):
+        # take them from the server's export
+        loops = _exported_loops(out / "server" / "loops.jsonl")
     write_loops(out, loops)
     merged = {r: bool(update.merged.get(r, False)) for r in poses}
     kf_bytes = {r: sum(v.values()) for r, v in snap.keyframe_bytes.items()}
@@ -193,3 +197,10 @@ def _latency(snap) -> dict:
     return {"keyframes": int(len(lat)), "p50_s": float(np.percentile(lat, 50)), "p90_s": float(np.percentile(lat, 90)),
             "p99_s": float(np.percentile(lat, 99)), "max_s": float(lat.max()),
             "throughput_keyframes_per_s": float(len(lat) / span) if span > 0 else float("nan")}
+
+
+def _exported_loops(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return [{**r, "inter_robot": r["robot_a"] != r["robot_b"]} for r in rows if r.get("weight", 1.0) > 0]

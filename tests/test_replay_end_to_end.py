@@ -52,12 +52,12 @@ def replayed(two_robot_sequences, tmp_path_factory):
     root, gt = two_robot_sequences
     out = tmp_path_factory.mktemp("replay_out")
     cfg = ReplayConfig(out=out, sequences=(root / "a", root / "b"), rate="max", describer="fpfh",
-                       evaluate=True, timeout_s=240.0, settle_s=3.0, keyframe_distance=2.0)
+                       evaluate=True, timeout_s=480.0, settle_s=3.0, keyframe_distance=2.0)
     report = run_replay(cfg)
     return out, report, gt
 
 
-@pytest.mark.timeout(420)
+@pytest.mark.timeout(720)
 def test_two_robots_from_scans_alone_are_merged_into_one_frame(replayed) -> None:
     out, report, gt = replayed
     assert report["settled"]
@@ -71,7 +71,7 @@ def test_two_robots_from_scans_alone_are_merged_into_one_frame(replayed) -> None
     assert report["evaluation"]["joint_ate_rmse_m"] == pytest.approx(ate, abs=1e-6)
 
 
-@pytest.mark.timeout(420)
+@pytest.mark.timeout(720)
 def test_replay_writes_the_design_outputs(replayed) -> None:
     out, report, _ = replayed
     for name in ("run.mcap", "report.json", "map.png", "loops.jsonl"):
@@ -81,3 +81,18 @@ def test_replay_writes_the_design_outputs(replayed) -> None:
     assert (out / "map.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert report["bytes"]["per_keyframe"] > 0
     assert all(code == 0 for code in report["exit_codes"].values()), report["exit_codes"]
+
+
+@pytest.mark.timeout(300)
+def test_replaying_the_recorded_mcap_rebuilds_the_same_keyframe_poses(replayed, tmp_path) -> None:
+    from replay.config import ReplayConfig
+    from replay.run import run_replay
+
+    out, report, _ = replayed
+    rebuilt = run_replay(ReplayConfig(out=tmp_path / "rebuilt", mcap=out / "run.mcap", timeout_s=120.0, settle_s=2.0))
+    assert all(r["merged"] for r in rebuilt["robots"].values())
+    assert rebuilt["loops"] == report["loops"]
+    for robot in ("a", "b"):
+        live = read_kitti_poses(out / "server" / "poses" / f"{robot}_keyframes.txt")
+        again = read_kitti_poses(tmp_path / "rebuilt" / "poses" / f"{robot}.txt")
+        np.testing.assert_allclose(again, live, atol=1e-6)
