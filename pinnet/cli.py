@@ -277,6 +277,13 @@ def evaluate(
     print(text)
 
 
+# Single-shot localisation (pinnet.localization): its commands live beside their package.
+from pinnet.localization.cli import BUILD_EPILOG, LOCALIZE_EPILOG, build_map, localize  # noqa: E402
+
+app.command("build-map", epilog=BUILD_EPILOG)(build_map)
+app.command("localize", epilog=LOCALIZE_EPILOG)(localize)
+
+
 def main() -> None:
     try:
         app()

@@ -746,3 +746,53 @@ def revisit_sequence(tmp_path_factory, town_world):
     shutil.copy(seq / "calib.txt", gt / "calib.txt")
     (seq / "poses.txt").write_text("ground truth must not be read by detect-loops / register-pairs\n")
     return SimpleNamespace(seq=seq, gt=gt, poses=rel, planted=planted)
+
+
+# ---------------------------------------------------------------------------------------------
+# Localisation (pinnet.localization): one small mapped area, built once per session.
+# ---------------------------------------------------------------------------------------------
+@pytest.fixture(scope="session")
+def localization_area(tmp_path_factory):
+    """~120 m of town street (validation world 150) driven once and accumulated into a map
+    (HDL-64, a scan every 2 m), the descriptor map built from it and saved; query scans from the
+    opposite direction of the same streets (the other lane, ~2.5 m aside, another time of day)
+    and one from a street > 150 m from any mapped position. Returns a namespace: world, dmap,
+    map_path, map_seq (KITTI-layout map drive with poses), queries [(scan, T_world_scan)],
+    outside (scan, T_world_scan)."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from pinnet.datasets import KittiWriter
+    from pinnet.localization.describers import make_describer
+    from pinnet.localization.descriptor_map import DescriptorMap
+    from pinnet.localization.map_cloud import MapCloudConfig, sequence_map_cloud
+    from pinnet.localization.simulated import Scanner, distance_to_drive, drive, route
+    from pinnet.localization.submaps import SubmapConfig
+    from pinnet.simulator import World
+
+    world = World(150, "town")
+    streets = route(world, 120.0, seed=0)
+    lane = world.roads.half_width * 0.35
+    mapped = drive(world, streets, lane, spacing=2.0, seed=0)
+    scanner = Scanner(world, "hdl64", seed=0)
+    root = tmp_path_factory.mktemp("localization")
+    with KittiWriter(root / "map_drive") as writer:
+        for scan, pose in scanner.scans(mapped.poses):
+            writer.add(scan, pose)
+    cloud = sequence_map_cloud(root / "map_drive", MapCloudConfig(), show_progress=False)
+    describer, spec = make_describer("fpfh", 40.0)
+    dmap = DescriptorMap.build(cloud, describer, spec, SubmapConfig(stride=10.0, radius=40.0), 0.3,
+                               show_progress=False)
+    map_path = dmap.save(root / "map.npz")
+    # The other lane, driven the other way: 1.75 + 0.75 = 2.5 m beside the mapping drive.
+    back = drive(world, streets, 0.75, spacing=2.0, seed=1, reverse=True)
+    picks = [len(back.poses) // 2 - 6, len(back.poses) // 2 + 6]
+    queries = [(scanner.scan(back.poses[i], 10_000 + i, 700.0 + i), back.poses[i]) for i in picks]
+    far = drive(world, route(world, 400.0, seed=5), lane, spacing=5.0, seed=5)
+    gap = distance_to_drive(far.poses[:, :2, 3], mapped.poses)
+    k = int(np.argmax(gap))
+    assert gap[k] > 150.0, "the out-of-map street is too close to the mapped area"
+    outside = (scanner.scan(far.poses[k], 20_000, 900.0), far.poses[k])
+    return SimpleNamespace(world=world, dmap=dmap, map_path=map_path, map_seq=root / "map_drive",
+                           queries=queries, outside=outside)
