@@ -3,61 +3,75 @@
     loc = Localizer(DescriptorMap.load("map.npz"))
     r = loc.localize(scan)          # r.T: map-from-scan (4, 4), or None when not localisable
 
-Steps, per query scan (no prior pose, no pose file):
+Per query scan (no prior pose, no pose file):
 
-1. Describe the scan, cropped to the submap radius (the map's describer and settings).
-2. Score every window of the map (``scoring.score_windows``): eq. 3's d(P, M_i) and the
-   geometric support of the mutual matches.
-3. Rank: ``ranking="distance"`` is the paper's argmin of d(P, M_i); ``"consistency"`` ranks by
-   support (see ``scoring``: with FPFH, eq. 3 does not tell places apart). The ``shortlist``
-   best windows get the registration's coarse step (mutual matches -> consistency clique ->
-   SVD, ``pinnet.registration``), and the ``candidates`` (3, the paper's) with the most
-   consistent correspondences -- with ``"distance"``, the 3 smallest d -- go on.
-4. Each candidate: GICP of the scan against the dense map around the coarse pose, then the
-   inlier ratio of dense correspondences (fraction of the scan's structure voxels with a map
-   point within ``inlier_radius``; ``pinnet.registration.gicp.inlier_ratio``).
-5. The candidate with the highest inlier ratio wins; below ``min_inlier_ratio`` the scan is
+1. Describe the scan, cropped to the submap radius, with the map's describer and settings.
+2. Rank the windows. ``ranking="distance"`` is the paper's: the 3 windows with the smallest
+   d(P, M_i) (eq. 3) are the candidates. ``ranking="consistency"`` (default) is a cascade,
+   because with FPFH eq. 3 hardly tells places apart (``scoring``'s docstring):
+
+   a. every window scored with the ``score_keypoints`` most salient keypoints on both sides
+      (``scoring.score_windows``: geometric support of the mutual matches); large maps
+      (``search``) score a sparse coarse level first, then every window near its best ones;
+   b. the ``rescore`` best re-scored with all keypoints and the 256 best mutual matches;
+   c. the ``shortlist`` best get the registration's coarse step (mutual matches ->
+      consistency clique -> SVD, ``pinnet.registration``) and a cheap dense check at the
+      coarse pose: the fraction of the scan's structure voxels that land in an occupied
+      ``overlap_voxel`` of the map;
+   d. the ``candidates`` (3, the paper's) with the highest coarse overlap go on.
+
+3. Each candidate: GICP of the scan against the dense map around its coarse pose, then the
+   inlier ratio of dense correspondences (the fraction of the scan's structure voxels with a
+   map point within ``inlier_radius``; ``pinnet.registration.gicp.inlier_ratio``).
+4. The candidate with the highest inlier ratio wins; below ``min_inlier_ratio`` the scan is
    declared non-localisable (T None).
-
-``min_inlier_ratio``: see :class:`LocalizationConfig`.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from pinnet.description import Describer, Description
 from pinnet.registration import GicpConfig, RegistrationConfig, coarse_from_matches, gicp_refine, inlier_ratio
 from pinnet.registration import match_descriptors, prepare_cloud
+from pinnet.registration.gicp import MIN_STRUCTURE_POINTS
 
 from .describers import describer_from_spec
 from .descriptor_map import DescriptorMap
+from .map_cloud import voxel_keys
 from .scoring import ScoringConfig, score_windows
 
 
 @dataclass(frozen=True)
 class LocalizationConfig:
-    """How a query is matched, registered and accepted.
+    """How a query is matched, registered and accepted (the numbers behind the defaults are in
+    docs/LOCALIZATION.md; ``bench/localization.py`` measures them).
 
-    ``min_inlier_ratio``: chosen on validation worlds; the measurements are in
-    docs/LOCALIZATION.md and ``bench/localization.py --tune``.
+    ``min_inlier_ratio = 0.78``: on validation worlds 100-105 (town, 240 in-map and 120
+    out-of-map queries), correctly localised queries had a dense inlier ratio of at least 0.75
+    (5th percentile 0.86), out-of-map queries and wrongly posed answers at most 0.81 (95th
+    percentile 0.60); 0.78 is the middle of the two extremes (``bench/localization.py``'s
+    ``choose_threshold``), which rejected all 120 out-of-map queries there.
     """
 
     ranking: str = "consistency"          # "consistency" or "distance" (the paper's argmin of eq. 3)
-    score_keypoints: int = 500            # most salient keypoints per window (and query) in the scoring
-    search: str = "auto"                  # "exhaustive", "coarse_to_fine", or "auto" (the latter above
-    exhaustive_limit: int = 2000          #   this many windows)
+    score_keypoints: int = 500            # step a: most salient keypoints per window and query
+    search: str = "auto"                  # "exhaustive", "coarse_to_fine", or "auto": coarse-to-fine
+    exhaustive_limit: int = 2000          #   above this many windows
     coarse_spacing: float = 30.0          # m between the windows of the coarse level
     coarse_keep: int = 8                  # coarse windows whose neighbourhoods are searched in full
-    shortlist: int = 12                   # windows that get the coarse registration
-    candidates: int = 3                   # windows that get GICP + the dense inlier ratio (the paper's 3)
-    min_inlier_ratio: float = 0.5         # below: not localisable
+    rescore: int = 40                     # step b
+    shortlist: int = 16                   # step c
+    candidates: int = 3                   # step d: windows that get GICP + the dense inlier ratio
+    overlap_voxel: float = 0.5            # m, the coarse dense check's map occupancy grid
+    min_inlier_ratio: float = 0.78        # below: not localisable
     inlier_radius: float = 0.5            # m, a dense correspondence
     target_margin: float = 15.0           # m added to the submap radius when cropping the map for GICP
     scoring: ScoringConfig = field(default_factory=ScoringConfig)
+    rescoring: ScoringConfig = field(default_factory=lambda: ScoringConfig(top_matches=256))
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
     gicp: GicpConfig = field(default_factory=lambda: GicpConfig(max_correspondence_distances=(2.0, 1.0)))
 
@@ -66,7 +80,8 @@ class LocalizationConfig:
             raise ValueError(f"ranking must be 'consistency' or 'distance', got {self.ranking!r}")
         if self.search not in ("auto", "exhaustive", "coarse_to_fine"):
             raise ValueError(f"search must be 'auto', 'exhaustive' or 'coarse_to_fine', got {self.search!r}")
-        if self.candidates < 1 or self.shortlist < self.candidates or not 0.0 <= self.min_inlier_ratio <= 1.0:
+        if (self.candidates < 1 or self.shortlist < self.candidates or self.rescore < self.shortlist
+                or not 0.0 <= self.min_inlier_ratio <= 1.0 or self.overlap_voxel <= 0):
             raise ValueError(f"invalid LocalizationConfig {self}")
 
 
@@ -74,17 +89,18 @@ class LocalizationConfig:
 class Candidate:
     window: int
     viewpoint: np.ndarray       # (3,) map frame
-    distance: float             # eq. 3
+    distance: float             # eq. 3 between the query and the window (all keypoints)
     support: int                # scoring's consistency support
     correspondences: int        # consistency-clique inliers of the coarse step
-    T: np.ndarray | None = None     # map-from-scan after GICP (for the registered candidates)
+    overlap: float              # coarse dense check (fraction of structure voxels in occupied map voxels)
+    T: np.ndarray | None = None     # map-from-scan after GICP (registered candidates)
     inlier_ratio: float = float("nan")
 
     def to_json(self) -> dict:
         return {"window": self.window, "viewpoint": [round(float(x), 3) for x in self.viewpoint],
                 "distance": _finite(self.distance), "support": self.support,
-                "correspondences": self.correspondences,
-                "inlier_ratio": None if np.isnan(self.inlier_ratio) else round(float(self.inlier_ratio), 4)}
+                "correspondences": self.correspondences, "overlap": _finite(self.overlap),
+                "inlier_ratio": _finite(self.inlier_ratio)}
 
 
 @dataclass(frozen=True)
@@ -109,7 +125,11 @@ class Localizer:
         self.map = descriptor_map
         self.config = config
         self.describer = describer if describer is not None else describer_from_spec(descriptor_map.describer, weights)
+        self._kdtree = None
+        self._coarse_windows = None
+        self._occupied = None
 
+    # ------------------------------------------------------------------------------------------
     def localize(self, scan: np.ndarray) -> LocalizationResult:
         """Pose of one scan (N, 3|4), sensor frame, in the map -- or not localisable."""
         cfg, dmap = self.config, self.map
@@ -121,16 +141,29 @@ class Localizer:
         xyz = xyz[np.all(np.isfinite(xyz), axis=1)]
         r = dmap.submaps.radius
         xyz = xyz[np.einsum("ij,ij->i", xyz, xyz) <= r * r]
-        query = self.describer.describe(xyz)
+        query = self.describer.describe(xyz) if len(xyz) >= 100 else None
         t1 = time.perf_counter()
         timings = {"describe": 1e3 * (t1 - t0)}
-        if len(query) < 3 or len(xyz) < 100:
+        if query is None or len(query) < 3:
             return LocalizationResult(None, 0.0, [], {**timings, "total": 1e3 * (time.perf_counter() - t0)})
-        sc = self._score(query)
-        t2 = time.perf_counter()
-        coarse = self._coarse(query, sc)
-        t3 = time.perf_counter()
         source = prepare_cloud(xyz, cfg.gicp.voxel, cfg.gicp.num_neighbors, cfg.gicp.num_threads)
+        if cfg.ranking == "distance":
+            sc = self._score(query, with_distance=True)
+            order = np.argsort(sc.distance, kind="stable")[:cfg.candidates]
+            t2 = time.perf_counter()
+            coarse = self._coarse(query, [int(w) for w in order if np.isfinite(sc.distance[w])], sc, source)
+        else:
+            sc = self._score(query, with_distance=False)
+            order = np.lexsort((-sc.mutual, -sc.support))[:cfg.rescore]
+            order = order[sc.mutual[order] > 0]
+            sc2 = score_windows(query, dmap.keypoints, dmap.descriptors, dmap.offsets, cfg.rescoring,
+                                with_distance=False, windows=order)
+            order = order[np.lexsort((-sc2.mutual[order], -sc2.support[order]))][:cfg.shortlist]
+            t2 = time.perf_counter()
+            coarse = self._coarse(query, [int(w) for w in order], sc2, source)
+            coarse.sort(key=lambda ct: (-ct[0].overlap, -ct[0].correspondences))
+            coarse = coarse[:cfg.candidates]
+        t3 = time.perf_counter()
         done = [self._register(c, T, source) for c, T in coarse]
         done.sort(key=lambda c: -c.inlier_ratio)
         t4 = time.perf_counter()
@@ -142,27 +175,27 @@ class Localizer:
         ok = best.inlier_ratio >= cfg.min_inlier_ratio
         return LocalizationResult(best.T if ok else None, float(best.inlier_ratio), done, timings)
 
-    def _score(self, query: Description):
-        """Window scores: every window, or (large maps) a sparse coarse level first and then
-        every window near its best ``coarse_keep`` windows."""
+    # ------------------------------------------------------------------------------------------
+    def _score(self, query: Description, with_distance: bool):
+        """Step a: every window, or (large maps) a sparse coarse level first and then every
+        window near its ``coarse_keep`` best."""
         cfg, dmap = self.config, self.map
         k = cfg.score_keypoints
         q = query.top(k)
         args = (dmap.keypoints, dmap.descriptors, dmap.offsets, cfg.scoring)
-        dist = cfg.ranking == "distance"
         if cfg.search == "exhaustive" or (cfg.search == "auto" and len(dmap) <= cfg.exhaustive_limit):
-            return score_windows(q, *args, with_distance=dist, max_keypoints=k)
+            return score_windows(q, *args, with_distance=with_distance, max_keypoints=k)
         coarse = self._coarse_level()
-        s1 = score_windows(q, *args, with_distance=dist, windows=coarse, max_keypoints=k)
-        key = s1.distance[coarse] if dist else None
-        order = np.argsort(key, kind="stable") if dist else np.lexsort((-s1.mutual[coarse], -s1.support[coarse]))
+        s1 = score_windows(q, *args, with_distance=with_distance, windows=coarse, max_keypoints=k)
+        order = (np.argsort(s1.distance[coarse], kind="stable") if with_distance
+                 else np.lexsort((-s1.mutual[coarse], -s1.support[coarse])))
         best = coarse[order[:cfg.coarse_keep]]
         near = self._tree().query_ball_point(dmap.viewpoints[best, :2], cfg.coarse_spacing + 5.0)
         fine = np.unique(np.concatenate([np.asarray(n, dtype=np.int64) for n in near]))
-        return score_windows(q, *args, with_distance=dist, windows=fine, max_keypoints=k)
+        return score_windows(q, *args, with_distance=with_distance, windows=fine, max_keypoints=k)
 
     def _tree(self):
-        if getattr(self, "_kdtree", None) is None:
+        if self._kdtree is None:
             from scipy.spatial import cKDTree
 
             self._kdtree = cKDTree(self.map.viewpoints[:, :2])
@@ -170,7 +203,7 @@ class Localizer:
 
     def _coarse_level(self) -> np.ndarray:
         """Windows at least ``coarse_spacing`` apart (greedy, in window order), computed once."""
-        if getattr(self, "_coarse_windows", None) is None:
+        if self._coarse_windows is None:
             tree, spacing = self._tree(), self.config.coarse_spacing
             taken = np.zeros(len(self.map), bool)
             blocked = np.zeros(len(self.map), bool)
@@ -181,16 +214,28 @@ class Localizer:
             self._coarse_windows = np.flatnonzero(taken)
         return self._coarse_windows
 
-    def _coarse(self, query: Description, sc) -> list[tuple[Candidate, np.ndarray]]:
-        """The candidates' coarse poses (map-from-scan), best first."""
+    def _occupancy(self) -> np.ndarray:
+        """Sorted keys of the map's occupied ``overlap_voxel`` voxels, computed once."""
+        if self._occupied is None:
+            self._occupied = np.unique(voxel_keys(self.map.index.points, self.config.overlap_voxel))
+        return self._occupied
+
+    def _overlap(self, source, T: np.ndarray) -> float:
+        pts = source.points[source.structure] if source.structure.sum() >= MIN_STRUCTURE_POINTS else source.points
+        moved = pts @ T[:3, :3].T + T[:3, 3]
+        occ = self._occupancy()
+        try:
+            keys = voxel_keys(moved, self.config.overlap_voxel)
+        except ValueError:           # a pose far outside the map's coordinate range
+            return 0.0
+        pos = np.minimum(np.searchsorted(occ, keys), len(occ) - 1)
+        return float(np.mean(occ[pos] == keys))
+
+    def _coarse(self, query: Description, windows: list[int], sc, source) -> list[tuple[Candidate, np.ndarray]]:
+        """Steps c: the coarse pose (map-from-scan) of each window and its dense check."""
         cfg, dmap = self.config, self.map
-        if cfg.ranking == "distance":
-            order = np.argsort(sc.distance, kind="stable")[:cfg.candidates]
-        else:
-            order = np.lexsort((-sc.mutual, -sc.support))[:cfg.shortlist]
-        order = [int(w) for w in order if sc.mutual[w] > 0]
         out = []
-        for w in order:
+        for w in windows:
             window = dmap.window(w)
             m = match_descriptors(query.descriptors, window.descriptors, cfg.registration.s,
                                   cfg.registration.match_mode)
@@ -198,17 +243,16 @@ class Localizer:
             if not co.fit.ok:
                 continue
             out.append((Candidate(w, dmap.viewpoints[w].copy(), float(m.distance), int(sc.support[w]),
-                                  co.fit.num_inliers), co.T))
-        if cfg.ranking != "distance":
-            out.sort(key=lambda ct: -ct[0].correspondences)
-        return out[:cfg.candidates]
+                                  co.fit.num_inliers, self._overlap(source, co.T)), co.T))
+        return out
 
     def _register(self, cand: Candidate, T: np.ndarray, source) -> Candidate:
+        """Step 3: GICP against the dense map around the coarse pose, then the inlier ratio."""
         cfg, dmap = self.config, self.map
         crop = dmap.index.crop(T[:2, 3], dmap.submaps.radius + cfg.target_margin)
         if len(crop) < 100:
-            return Candidate(cand.window, cand.viewpoint, cand.distance, cand.support, cand.correspondences, T, 0.0)
+            return replace(cand, T=T, inlier_ratio=0.0)
         target = prepare_cloud(crop, cfg.gicp.voxel, cfg.gicp.num_neighbors, cfg.gicp.num_threads)
         g = gicp_refine(source, target, T, cfg.gicp)
         ratio = inlier_ratio(source, target, g.T, cfg.inlier_radius, True, cfg.gicp.num_threads)
-        return Candidate(cand.window, cand.viewpoint, cand.distance, cand.support, cand.correspondences, g.T, ratio)
+        return replace(cand, T=g.T, inlier_ratio=ratio)
