@@ -107,7 +107,9 @@ class AgentService:
     def set_state(self, state: str) -> None:
         if state != self.state:
             self.state = state
-            self._event("status")
+            # the state travels with the event: a short run may already be "draining" by the
+            # time the worker gets to it, and every transition must still be reported once
+            self._event("status", state)
 
     @property
     def keyframes_sent(self) -> int:
@@ -230,7 +232,7 @@ class AgentService:
             elif kind == "matching":
                 self._handle_matching(payload)
             elif kind == "status":
-                self._put_status()
+                self._put_status(payload)
             try:
                 item = self._events.get_nowait()
             except queue.Empty:
@@ -296,11 +298,11 @@ class AgentService:
                              congestion_control=zenoh.CongestionControl.BLOCK)
             self.schedule.sent(seq, now)
 
-    def _put_status(self) -> None:
+    def _put_status(self, state: str | None = None) -> None:
         if self.session is None:
             return
         status = RobotStatus(robot=self.config.robot, stamp=time.time(), keyframes_sent=self.keyframes_sent,
-                             outbox_len=len(self.outbox.pending()), state=self.state)
+                             outbox_len=len(self.outbox.pending()), state=state or self.state)
         self.session.put(self.keys["status"], protocol.encode(status))
 
     # ---- scan requests ------------------------------------------------------------------

@@ -1,7 +1,9 @@
 """Single-shot localisation in a prebuilt map: accuracy, rejection and speed on simulated worlds.
 
     .venv/bin/python bench/localization.py areas --seeds 100-103 --records val.json   # tuning (validation)
-    .venv/bin/python bench/localization.py large --seed 200 --docs docs/LOCALIZATION.md  # >= 1 km2, evaluation
+    .venv/bin/python bench/localization.py areas --seeds 200-205 --json eval.json        # held-out evaluation
+    .venv/bin/python bench/localization.py large --seed 200 --json large.json           # >= 1 km2, evaluation
+    .venv/bin/python bench/localization.py docs --areas eval.json --large large.json     # docs/LOCALIZATION.md
 
 ``areas``: per world, one mapping drive (HDL-64, a scan every ``--spacing`` m, accumulated into a
 map with its exact poses) and query scans cast at another time of day from two other drives
@@ -204,9 +206,13 @@ def areas(args) -> None:
         if args.records:
             Path(args.records).write_text(json.dumps({"worlds": per_world, "records": all_recs}, indent=0))
     t, stats = choose_threshold(all_recs)
-    print(json.dumps({"worlds": per_world, "all": summarise(all_recs, cfg.min_inlier_ratio),
-                      "threshold_rule": t, "threshold_stats": stats,
-                      "at_rule_threshold": summarise(all_recs, t)}, indent=1))
+    out = {"seeds": seeds, "styles": styles, "stride": args.stride, "radius": args.radius,
+           "min_inlier_ratio": cfg.min_inlier_ratio, "worlds": per_world,
+           "all": summarise(all_recs, cfg.min_inlier_ratio), "threshold_rule": t, "threshold_stats": stats,
+           "at_rule_threshold": summarise(all_recs, t)}
+    print(json.dumps(out, indent=1))
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1))
 
 
 # ----------------------------------------------------------------------------------------- large
@@ -214,34 +220,99 @@ def large(args) -> None:
     if args.seed not in EVALUATION_SEEDS and not args.allow_any_seed:
         raise SystemExit("the >= 1 km2 benchmark reports on an evaluation world (seeds 200-299)")
     t0 = time.perf_counter()
-    world = scaled_town(args.seed, 15, 19)
+    cols, rows = (int(x) for x in args.grid.split("x"))
+    world = scaled_town(args.seed, cols, rows)
     t_world = time.perf_counter() - t0
-    streets = serpentine_route(world, [0, 3, 6, 9])
+    streets = serpentine_route(world, [int(r) for r in args.map_rows.split(",")])
     submaps = SubmapConfig(stride=args.stride, radius=args.radius)
     mapped, dmap, describer = build_map(world, streets, args.spacing, submaps, not args.quiet)
     if args.save_map:
         dmap.save(args.save_map)
     rng = np.random.default_rng([args.seed, 0xB16])
     queries = query_poses(world, streets, args.queries, rng, args.spacing)
-    north = serpentine_route(world, [14, 16, 18])
+    north = serpentine_route(world, [int(r) for r in args.outside_rows.split(",")])
     queries += [("outside", T) for T in outside_poses(world, mapped.poses, args.outside, rng, north)]
     scanner = Scanner(world, "hdl64", seed=1)
     results = {}
-    for search in ("coarse_to_fine", "exhaustive")[: 1 if args.fast_only else 2]:
-        cfg = replace(LocalizationConfig(), search=search)
+    runs = [(f"coarse_to_fine (keep {k})" if len(args.coarse_keep.split(",")) > 1 else "coarse_to_fine",
+             replace(LocalizationConfig(), search="coarse_to_fine", coarse_keep=int(k)))
+            for k in args.coarse_keep.split(",")]
+    if not args.fast_only:
+        runs.append(("exhaustive", replace(LocalizationConfig(), search="exhaustive")))
+    for name, cfg in runs:
         loc = Localizer(dmap, cfg, describer=describer)
-        progress(f"{search}: {len(queries)} queries")
-        recs = run_queries(loc, scanner, queries, 30_000)
-        results[search] = {"summary": summarise(recs, cfg.min_inlier_ratio),
-                           "stages_ms": {k: statistics.median([r["time_ms"][k] for r in recs])
-                                         for k in recs[0]["time_ms"]}}
-        progress(json.dumps(results[search]))
-    out = {"seed": args.seed, "world_build_s": round(t_world, 1), "route_km": round(
+        # The exhaustive search is timed on every k-th query only (it scores every window).
+        subset = queries if cfg.search == "coarse_to_fine" else queries[::max(1, len(queries) // args.exhaustive_queries)]
+        progress(f"{name}: {len(subset)} queries")
+        recs = run_queries(loc, scanner, subset, 30_000)
+        results[name] = {"summary": summarise(recs, cfg.min_inlier_ratio),
+                         "stages_ms": {k: statistics.median([r["time_ms"][k] for r in recs])
+                                       for k in recs[0]["time_ms"]}}
+        progress(json.dumps(results[name]))
+    out = {"seed": args.seed, "grid": args.grid, "world_build_s": round(t_world, 1), "route_km": round(
         float(np.linalg.norm(np.diff(mapped.poses[:, :2, 3], axis=0), axis=1).sum()) / 1e3, 2),
         "map_scans": len(mapped.poses), "map": dmap.summary(), "results": results}
     print(json.dumps(out, indent=1))
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))
+
+
+# ----------------------------------------------------------------------------------------- docs
+def _pct(x: float) -> str:
+    return "n/a" if x != x else f"{100 * x:.1f} %"
+
+
+def render(areas_json: dict | None, large_json: dict | None) -> str:
+    lines = ["### Results (`bench/localization.py`)", ""]
+    if areas_json:
+        a = areas_json
+        lines += [f"Evaluation worlds {a['seeds'][0]}-{a['seeds'][-1]} ({', '.join(sorted(set(a['styles'])))}; "
+                  f"HDL-64; windows every {a['stride']:g} m, radius {a['radius']:g} m; threshold "
+                  f"{a['min_inlier_ratio']}), FPFH describer:", "",
+                  "| world | windows | in-map queries | localised (TE <= 0.3 m, RE <= 1 deg) | wrong poses accepted "
+                  "| out-of-map queries | rejected | time / query (median) |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for w in a["worlds"]:
+            lines.append(f"| {w['seed']} {w['style']} | {w['windows']} | {w['inside']} | {_pct(w['localised'])} | "
+                         f"{w['inside_wrong_accepted']} | {w['outside']} | {_pct(w['outside_rejected'])} | "
+                         f"{w['time_ms_median'] / 1e3:.2f} s |")
+        s = a["all"]
+        lines += [f"| **all** | | {s['inside']} | **{_pct(s['localised'])}** | {s['inside_wrong_accepted']} | "
+                  f"{s['outside']} | **{_pct(s['outside_rejected'])}** | {s['time_ms_median'] / 1e3:.2f} s |", ""]
+    if large_json:
+        g, m = large_json, large_json["map"]
+        lines += [f"Map of >= 1 km2: evaluation world {g['seed']} (town grid {g['grid']} junctions), one "
+                  f"{g['route_km']} km mapping drive ({g['map_scans']} HDL-64 scans). Map extent "
+                  f"{m['extent_m'][0]:.0f} x {m['extent_m'][1]:.0f} m = {m['bounding_area_km2']} km2 "
+                  f"(10 m columns holding map points: {m['occupied_area_km2']} km2), {m['map_points']} map points, "
+                  f"{m['windows']} windows, {m['keypoints']} keypoints.", "",
+                  f"* map cloud (cast + accumulate): {m.get('map_cloud_s', float('nan')):.0f} s; "
+                  f"descriptor-map build (free ground, virtual scans, FPFH per window): {m['build_s']:.0f} s "
+                  f"({1e3 * m['build_s'] / m['windows']:.0f} ms per window)", ""]
+        lines += ["| search | queries | localised | wrong accepted | out-of-map rejected | time / query median "
+                  "(p90) | describe / score / coarse / register (median ms) |", "| --- | --- | --- | --- | --- | --- | --- |"]
+        for name, r in g["results"].items():
+            s, st = r["summary"], r["stages_ms"]
+            lines.append(f"| {name} | {s['inside']} + {s['outside']} | {_pct(s['localised'])} | "
+                         f"{s['inside_wrong_accepted']} | {_pct(s['outside_rejected'])} | "
+                         f"{s['time_ms_median'] / 1e3:.2f} s ({s['time_ms_p90'] / 1e3:.2f} s) | "
+                         f"{st['describe']:.0f} / {st['score']:.0f} / {st['coarse']:.0f} / {st['register']:.0f} |")
+        lines.append("")
+    lines.append("Timings: 2 shared CPU cores (a training run beside), single-threaded BLAS; compare ratios.")
+    return "\n".join(lines)
+
+
+def docs(args) -> None:
+    block = render(json.loads(Path(args.areas).read_text()) if args.areas else None,
+                   json.loads(Path(args.large).read_text()) if args.large else None)
+    path = Path(args.out)
+    text = path.read_text()
+    a, b = "<!-- bench:localization:begin -->", "<!-- bench:localization:end -->"
+    if a not in text or b not in text:
+        raise SystemExit(f"{path} has no {a} ... {b} block")
+    head, rest = text.split(a, 1)
+    path.write_text(head + a + "\n" + block + "\n" + b + rest.split(b, 1)[1])
+    print(block)
 
 
 def main() -> None:
@@ -260,14 +331,25 @@ def main() -> None:
     a.add_argument("--styles", default="town")
     a.add_argument("--route", type=float, default=400.0, help="m of mapped streets per world")
     a.add_argument("--records", default=None, help="JSON file for every query's numbers (validation only)")
+    a.add_argument("--json", default=None, help="JSON file for the summary")
     g = sub.choices["large"]
     g.add_argument("--seed", type=int, default=200)
     g.add_argument("--allow-any-seed", action="store_true", help="try it on a validation world")
     g.add_argument("--fast-only", action="store_true", help="coarse-to-fine search only")
+    g.add_argument("--coarse-keep", default=str(LocalizationConfig.coarse_keep),
+                   help="coarse windows searched in full (comma list: one run each)")
+    g.add_argument("--exhaustive-queries", type=int, default=12, help="queries timed with the exhaustive search")
+    g.add_argument("--grid", default="15x19", help="junctions, columns x rows")
+    g.add_argument("--map-rows", default="0,3,6,9", help="grid rows the mapping drive follows")
+    g.add_argument("--outside-rows", default="14,16,18", help="grid rows the out-of-map queries come from")
     g.add_argument("--save-map", default=None)
     g.add_argument("--json", default=None)
+    d = sub.add_parser("docs", help="write the results block of docs/LOCALIZATION.md")
+    d.add_argument("--areas", default=None)
+    d.add_argument("--large", default=None)
+    d.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "docs" / "LOCALIZATION.md"))
     args = ap.parse_args()
-    {"areas": areas, "large": large}[args.cmd](args)
+    {"areas": areas, "large": large, "docs": docs}[args.cmd](args)
 
 
 if __name__ == "__main__":

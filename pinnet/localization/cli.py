@@ -16,7 +16,7 @@ from pathlib import Path
 
 import typer
 
-BUILD_EPILOG = ("Example: pinnet build-map --sequence sim/robot0 --out map.npz --window 80 --stride 10   "
+BUILD_EPILOG = ("Example: pinnet build-map --sequence sim/robot0 --out map.npz --window 80 --stride 7   "
                 "(or --cloud prebuilt_map.ply)")
 LOCALIZE_EPILOG = "Example: pinnet localize --map map.npz --scans sim/robot1 --out poses.jsonl"
 
@@ -30,7 +30,7 @@ def build_map(
     window: float = typer.Option(80.0, "--window", min=10.0,
                                  help="Submap diameter (m): a submap is what a sensor at its viewpoint sees within "
                                       "window/2; query scans are cropped to the same radius."),
-    stride: float = typer.Option(10.0, "--stride", min=1.0, help="Spacing (m) of the window grid."),
+    stride: float = typer.Option(7.0, "--stride", min=1.0, help="Spacing (m) of the window grid."),
     describer: str = typer.Option("fpfh", "--describer",
                                   help="fpfh (handcrafted, always available) or pinnet (needs trained weights)."),
     weights: Path = typer.Option(None, "--weights", help="PinNet checkpoint (default: PINNET_WEIGHTS or "

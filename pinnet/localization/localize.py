@@ -164,7 +164,8 @@ class Localizer:
             coarse.sort(key=lambda ct: (-ct[0].overlap, -ct[0].correspondences))
             coarse = coarse[:cfg.candidates]
         t3 = time.perf_counter()
-        done = [self._register(c, T, source) for c, T in coarse]
+        targets: list = []           # (centre, prepared map crop): candidates in one place share one
+        done = [self._register(c, T, source, targets) for c, T in coarse]
         done.sort(key=lambda c: -c.inlier_ratio)
         t4 = time.perf_counter()
         timings.update(score=1e3 * (t2 - t1), coarse=1e3 * (t3 - t2), register=1e3 * (t4 - t3),
@@ -246,13 +247,17 @@ class Localizer:
                                   co.fit.num_inliers, self._overlap(source, co.T)), co.T))
         return out
 
-    def _register(self, cand: Candidate, T: np.ndarray, source) -> Candidate:
-        """Step 3: GICP against the dense map around the coarse pose, then the inlier ratio."""
+    def _register(self, cand: Candidate, T: np.ndarray, source, targets: list) -> Candidate:
+        """Step 3: GICP against the dense map around the coarse pose, then the inlier ratio.
+        A map crop prepared for an earlier candidate within ``target_margin / 2`` is reused."""
         cfg, dmap = self.config, self.map
-        crop = dmap.index.crop(T[:2, 3], dmap.submaps.radius + cfg.target_margin)
-        if len(crop) < 100:
-            return replace(cand, T=T, inlier_ratio=0.0)
-        target = prepare_cloud(crop, cfg.gicp.voxel, cfg.gicp.num_neighbors, cfg.gicp.num_threads)
+        target = next((t for c, t in targets if np.linalg.norm(c - T[:2, 3]) <= cfg.target_margin / 2), None)
+        if target is None:
+            crop = dmap.index.crop(T[:2, 3], dmap.submaps.radius + cfg.target_margin)
+            if len(crop) < 100:
+                return replace(cand, T=T, inlier_ratio=0.0)
+            target = prepare_cloud(crop, cfg.gicp.voxel, cfg.gicp.num_neighbors, cfg.gicp.num_threads)
+            targets.append((T[:2, 3].copy(), target))
         g = gicp_refine(source, target, T, cfg.gicp)
         ratio = inlier_ratio(source, target, g.T, cfg.inlier_radius, True, cfg.gicp.num_threads)
         return replace(cand, T=g.T, inlier_ratio=ratio)

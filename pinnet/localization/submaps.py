@@ -39,7 +39,7 @@ from .map_index import MapIndex
 
 @dataclass(frozen=True)
 class SubmapConfig:
-    stride: float = 10.0                        # m between window centres
+    stride: float = 7.0                         # m between window centres
     radius: float = 40.0                        # m, extent of a submap and of the query crop
     sensor_height: float = 1.73                 # m above the ground (KITTI's HDL-64)
     fov_deg: tuple[float, float] = (-24.9, 2.0) # vertical field of view of the query sensor
