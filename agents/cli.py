@@ -56,7 +56,11 @@ def run(
     connect: list[str] = typer.Option([], "--connect", help="Zenoh endpoint to connect to, e.g. "
                                                             "tcp/127.0.0.1:7447 (repeatable)."),
     listen: list[str] = typer.Option([], "--listen", help="Zenoh endpoint to listen on (repeatable)."),
-    mode: str = typer.Option("peer", "--mode", help="Zenoh mode: peer or client (client: through a router)."),
+    mode: str | None = typer.Option(None, "--mode", help="Zenoh mode: peer or client (client: through a router). "
+                                    "Default: the --zenoh-config file's, else peer."),
+    zenoh_file: Path | None = typer.Option(None, "--zenoh-config", help="Zenoh configuration file applied first, "
+                                           "e.g. the robots/<robot>.json5 that pinnet-fleet-access writes "
+                                           "(router endpoints, credentials, the fleet's TLS CA)."),
     multicast_scouting: bool = typer.Option(False, "--multicast-scouting",
                                             help="Also discover peers by UDP multicast (off by default)."),
     user: str | None = typer.Option(None, "--user", help="Zenoh user name (router with access control); the "
@@ -110,7 +114,8 @@ def run(
 
     config = AgentConfig(
         fleet=fleet, robot=robot, source=source,
-        zenoh=ZenohConfig(tuple(connect), tuple(listen), mode, multicast_scouting, user, password),
+        zenoh=ZenohConfig(tuple(connect), tuple(listen), mode or (None if zenoh_file else "peer"), multicast_scouting,
+                          user, password, file=zenoh_file),
         odometry_file=odometry,
         describer=DescriberConfig(describer, max_keypoints, "float32" if float32_descriptors else "float16", weights),
         rate=rate_value, outbox=outbox, frames=frame_range, trajectory_out=trajectory_out,

@@ -196,7 +196,7 @@ class AgentService:
         self._token = s.liveliness().declare_token(k["alive"])
         self.connected.set()
         self._event("matching", bool(probe.matching_status.matching))
-        log.info("robot %s: Zenoh session open (%s, connect %s)", self.config.robot, self.config.zenoh.mode,
+        log.info("robot %s: Zenoh session open (%s, connect %s)", self.config.robot, self.config.zenoh.mode or "file",
                  ", ".join(self.config.zenoh.connect) or "-")
         return True
 

@@ -257,8 +257,10 @@ class FakeRobot:
     publishes keyframes, collects the server's acks and answers scan queries from `scans`
     (seq -> (N, 3) float32 points)."""
 
-    def __init__(self, fleet, name, connect=(), listen=(), scans=None, alive=True):
+    def __init__(self, fleet, name, connect=(), listen=(), scans=None, alive=True, config_file=None):
         import threading
+
+        import zenoh
 
         import protocol
 
@@ -267,7 +269,8 @@ class FakeRobot:
         self.acks: list[int] = []
         self.scan_queries: list[int] = []
         self._cond = threading.Condition()
-        self.session = zenoh_peer(listen, connect)
+        # config_file: a Zenoh client configuration (e.g. pinnet-fleet-access's robots/<robot>.json5)
+        self.session = zenoh.open(zenoh.Config.from_file(str(config_file))) if config_file else zenoh_peer(listen, connect)
         self._sub = self.session.declare_subscriber(protocol.ack_key(fleet, name), self._on_ack)
         self._q = self.session.declare_queryable(protocol.scan_wildcard(fleet, name), self._on_scan)
         self._token = self.session.liveliness().declare_token(protocol.alive_key(fleet, name)) if alive else None
