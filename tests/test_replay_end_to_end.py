@@ -96,3 +96,94 @@ def test_replaying_the_recorded_mcap_rebuilds_the_same_keyframe_poses(replayed, 
         live = read_kitti_poses(out / "server" / "poses" / f"{robot}_keyframes.txt")
         again = read_kitti_poses(tmp_path / "rebuilt" / "poses" / f"{robot}.txt")
         np.testing.assert_allclose(again, live, atol=1e-6)
+
+
+def _doctor_log(src: Path, dst: Path, gt: dict, fraction: float, seed: int) -> int:
+    """Copy the server's log, adding `fraction` x (accepted loops) FALSE loops to its journal,
+    each right after a real loop's verdict: a pair of keyframes more than 20 m apart, joined by
+    a transform as plausible as a real one (yaw within 30 deg, under 3 m) and the information
+    of the real loop next to it -- what perceptual aliasing that passed the descriptor and
+    geometric tests would give. Returns how many were added."""
+    from mapserver.recorder import JOURNAL_TOPIC, LogReader, McapRecorder, read_json
+
+    rng = np.random.default_rng(seed)
+    msgs = list(LogReader(src))
+    ops = [(i, read_json(m)) for i, m in enumerate(msgs) if m.topic == JOURNAL_TOPIC]
+    frames = {}                                   # (robot, seq) -> frame index, from the logged keyframes
+    import protocol
+
+    for m in msgs:
+        if m.topic.endswith("/keyframe"):
+            kf = protocol.decode(m.data, expected_kind="Keyframe")
+            frames[(kf.robot, kf.seq)] = kf.frame_index
+    accepted = [(i, op) for i, op in ops if op["op"] == "loop" and op["accepted"]]
+    n_false = int(round(fraction * len(accepted)))
+    inserts: dict[int, list[dict]] = {}
+    for j in rng.permutation(len(accepted)):         # at random points of the run ...
+        if len(inserts) == n_false:
+            break
+        i, real = accepted[j]
+        known = [(op["robot"], op["seq"]) for idx, op in ops if idx < i and op["op"] == "kf"]
+        xy = np.array([gt[r][frames[(r, s)]][:3, 3] for r, s in known])
+        far = np.argwhere(np.linalg.norm(xy[:, None] - xy[None], axis=2) > 20.0)
+        if not len(far):                             # ... where two keyframes 20 m apart exist
+            continue
+        a, b = (known[t] for t in far[rng.integers(len(far))])
+        yaw = rng.uniform(-np.pi / 6, np.pi / 6)
+        T = np.eye(4)
+        T[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+        T[:2, 3] = rng.uniform(-2.0, 2.0, 2)
+        cid = 10**6 + len(inserts)
+        inserts[i] = [{"op": "cand", "id": cid, "robot_a": a[0], "seq_a": int(a[1]), "robot_b": b[0],
+                       "seq_b": int(b[1]), "distance": 0.1, "corr": []},
+                      {**real, "id": cid, "T": T.reshape(-1).tolist()}]
+    n_false = len(inserts)
+    rec = McapRecorder(dst)
+    for i, m in enumerate(msgs):
+        rec.copy(m)
+        for op in inserts.get(i, []):
+            rec.record_json(JOURNAL_TOPIC, op, schema_name="pinnet.JournalOp")
+    rec.close()
+    return n_false
+
+
+def _keyframe_ate(server, gt: dict) -> float:
+    est, ref = {}, {}
+    for robot, (seqs, poses) in server.graph.keyframe_poses().items():
+        est[robot] = poses
+        ref[robot] = gt[robot][[server._kf_info[(robot, int(s))].frame_index for s in seqs]]
+    return joint_absolute_trajectory_error(est, ref).rmse
+
+
+@pytest.mark.timeout(300)
+def test_twenty_percent_false_loops_in_the_live_servers_log_change_the_ate_by_less_than_five_percent(
+        replayed, tmp_path) -> None:
+    """The replay's own server log, with 20 % false loops written into its journal as ACCEPTED
+    verdicts (harder than candidates: they skip geometric verification), resumed by a real
+    server: the robust back end (GNC-TLS) keeps the final ATE within 5 %."""
+    from conftest import free_tcp_endpoint
+    from mapserver.graph import GraphConfig
+    from mapserver.server import MapServer, ServerConfig, ZenohConfig
+
+    out, _, gt = replayed
+    doctored = tmp_path / "doctored.mcap"
+    n_false = _doctor_log(out / "run.mcap", doctored, gt, 0.2, seed=3)
+    assert n_false >= 2
+
+    def resumed(log: Path, name: str, **cfg) -> float:
+        server = MapServer(ServerConfig(fleet="replay", record=tmp_path / f"{name}.mcap", resume=log,
+                                        out=tmp_path / name, zenoh=ZenohConfig(listen=(free_tcp_endpoint(),)), **cfg))
+        server.start()
+        server.stop()                               # the final, fully judged map (export)
+        return _keyframe_ate(server, gt)
+
+    clean, dirty = resumed(out / "run.mcap", "clean"), resumed(doctored, "dirty")
+    assert abs(dirty - clean) < 0.05 * clean, f"ATE {dirty:.4f} m with {n_false} false loops vs {clean:.4f} m"
+    report = json.loads((tmp_path / "dirty" / "report.json").read_text())
+    weights = {(ra, sa, rb, sb): w for ra, sa, rb, sb, w in report["loop_weights"]}
+    assert len(weights) >= n_false
+    # the same log without robust handling is wrecked by them: the test has teeth
+    plain = resumed(doctored, "plain", graph=GraphConfig(robust="none"))
+    print(f"\nfalse loops: {n_false} added to {len(weights) - n_false} accepted; keyframe ATE {clean:.4f} m clean, "
+          f"{dirty:.4f} m with them ({100 * (dirty - clean) / clean:+.2f} %), {plain:.3f} m without GNC")
+    assert plain > 3 * clean, f"non-robust ATE {plain:.3f} m vs {clean:.3f} m"
