@@ -22,7 +22,7 @@ app = typer.Typer(add_completion=False, rich_markup_mode=None,
                        "optimises one pose graph, records everything to MCAP.")
 
 EPILOG = ("Example: pinnet-mapserver --fleet f1 --listen tcp/127.0.0.1:7447 --record run.mcap --out out/  "
-          "(after a crash: the same command with --resume run.mcap)")
+          "(after a crash: the same command with --resume run.mcap; in a known area: --prior-map map.npz)")
 
 
 @app.command(epilog=EPILOG)
@@ -35,7 +35,11 @@ def serve(
                                      help="Zenoh endpoint to listen on (repeatable; default "
                                           "tcp/127.0.0.1:7447 in peer/router mode, none as a client)."),
     connect: list[str] = typer.Option([], "--connect", help="Zenoh endpoint to connect to (repeatable)."),
-    mode: str = typer.Option("peer", "--mode", help="Zenoh session mode: peer, router or client."),
+    mode: str = typer.Option(None, "--mode", help="Zenoh session mode: peer, router or client (default: the "
+                             "--zenoh-config file's, else peer)."),
+    zenoh_file: Path = typer.Option(None, "--zenoh-config", help="Zenoh configuration file applied first, e.g. the "
+                                    "router.json5 of pinnet-fleet-access (credentials, access control, TLS keys); "
+                                    "--mode/--listen/--connect/--zenoh override it."),
     multicast: bool = typer.Option(False, "--multicast-scouting", help="Enable Zenoh multicast scouting "
                                                                        "(off: explicit endpoints only)."),
     out: Path = typer.Option(None, "--out", help="Exports at shutdown: poses/<robot>_keyframes.txt, loops.jsonl, "
@@ -43,6 +47,19 @@ def serve(
     resume: Path = typer.Option(None, "--resume", help="Rebuild the state from this log first (it may be "
                                                        "the --record file: it is then rewritten in place)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --record file."),
+    merge_logs: list[Path] = typer.Option([], "--merge-log", help="Another session's log (repeatable): after "
+                                          "--resume, its keyframes and dense scans are taken in as if its robots "
+                                          "sent them now and aligned with this map through loops. Robot names "
+                                          "must not collide."),
+    prior_map: Path = typer.Option(None, "--prior-map", help="Descriptor map (pinnet build-map) whose frame "
+                                   "becomes the map frame: arriving robots are localised in it, and "
+                                   "pinnet/<fleet>/map/localize answers single keyframes. Built with the "
+                                   "robots' --describer."),
+    localize_every: int = typer.Option(5, "--localize-every", min=1, help="With --prior-map: retry a robot "
+                                       "not yet placed every this many of its keyframes."),
+    archive_scans: bool = typer.Option(False, "--archive-scans", help="Fetch and log every keyframe's dense "
+                                       "scan (not only loop candidates'), so later sessions can be aligned "
+                                       "with this log after its robots have gone."),
     describer: str = typer.Option("fpfh", "--describer", help="Describer the robots use: fpfh (33-d) or pinnet."),
     describer_dim: int = typer.Option(None, "--describer-dim", min=1,
                                       help="Descriptor dimension (default: the describer's, 33 / 256)."),
@@ -62,12 +79,17 @@ def serve(
     logging.basicConfig(level=getattr(logging, log_level.upper(), logging.INFO), stream=sys.stderr,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     from mapserver.loops import LoopConfig
+    from mapserver.prior_map import PriorMapConfig
     from mapserver.recorder import RecorderConfig
     from mapserver.server import MapServer, ServerConfig, ZenohConfig
 
-    if mode not in ("peer", "router", "client"):
+    if zenoh_file is not None and not zenoh_file.is_file():
+        raise typer.BadParameter(f"--zenoh-config {zenoh_file}: no such file")
+    if mode is None and zenoh_file is None:
+        mode = "peer"
+    if mode is not None and mode not in ("peer", "router", "client"):
         raise typer.BadParameter(f"--mode must be peer, router or client, got {mode!r}")
-    if not listen and mode != "client":
+    if not listen and mode not in ("client", None):
         listen = ["tcp/127.0.0.1:7447"]
     extra = []
     for item in zenoh_settings:
@@ -78,8 +100,11 @@ def serve(
     try:
         loops = LoopConfig.for_describer(describer, describer_dim, exclude=exclude)
         config = ServerConfig(fleet=fleet, record=record, out=out, resume=resume, overwrite=overwrite,
+                              merge_logs=tuple(merge_logs), archive_scans=archive_scans,
+                              prior_map=None if prior_map is None else PriorMapConfig(prior_map, localize_every),
+                              describer=describer,
                               zenoh=ZenohConfig(mode=mode, listen=tuple(listen), connect=tuple(connect),  # type: ignore[arg-type]
-                                                multicast_scouting=multicast, extra=tuple(extra)),
+                                                multicast_scouting=multicast, extra=tuple(extra), file=zenoh_file),
                               scan_timeout_s=scan_timeout, loops=loops,
                               recorder=RecorderConfig(fsync=fsync, compression=compression),  # type: ignore[arg-type]
                               progress=True)

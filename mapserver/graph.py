@@ -55,6 +55,15 @@ Determinism
     optimised at different points agree after it to ~1e-8 m (tested to 1e-6): call it before
     exports and reports.
 
+Prior maps (``GraphConfig.map_frame = "anchors"``)
+    The map frame is an external map's: no robot defines it. ``add_map_anchor`` puts a prior
+    factor (map-from-keyframe) on one keyframe; every anchored robot joins one virtual map
+    node in the component union-find, and that component (anchors, plus robots joined to them
+    by loops) is the map component: it carries no root prior, the anchors hold it, and a new
+    anchor forces a batch re-solve that moves the joining group into the map frame by its
+    first anchor (as a merge does by loops). Anchors are known inliers for GNC. Robots of
+    other components stay unmerged, in their own odometry frames.
+
 ``map_from_odom`` is the correction at each robot's latest keyframe
 (``pose_map(last) @ inv(odom(last))``), the transform a robot applies to its current
 odometry pose to place itself in the map; identity while unmerged.
@@ -103,6 +112,10 @@ class GraphConfig:
     lm_max_iterations: int = 30             # LM inside the batch re-solve (per GNC step)
     fast_path: bool = True                  # least-squares fixed-point checks before GNC proper
     lm_relative_error_tol: float = 1e-5
+    # "first_robot": the first robot's odometry frame is the map frame (the fleet contract);
+    # "anchors": an external map's frame (a prior map) -- robots are placed in it by map
+    # anchors (add_map_anchor) or by loops to anchored robots, and are unmerged until then.
+    map_frame: Literal["first_robot", "anchors"] = "first_robot"
 
     def __post_init__(self) -> None:
         if self.robust not in ("gnc", "cauchy", "none"):
@@ -114,6 +127,8 @@ class GraphConfig:
         sig = (*self.anchor_sigmas, *self.gnc_weak_prior_sigmas, self.min_sigma, self.cauchy_k)
         if not all(s > 0 for s in sig) or min(self.loop_extra_sigmas) < 0:
             raise ValueError("sigmas and cauchy_k must be > 0 (loop_extra_sigmas >= 0)")
+        if self.map_frame not in ("first_robot", "anchors"):
+            raise ValueError(f"unknown map_frame {self.map_frame!r}; choose first_robot or anchors")
         if self.gnc_min_new_loops < 1 or self.gnc_new_loop_fraction < 0 or self.extra_isam2_updates < 0:
             raise ValueError("gnc_min_new_loops >= 1, gnc_new_loop_fraction >= 0, extra_isam2_updates >= 0")
 
@@ -128,6 +143,19 @@ class _Loop:
     cov: np.ndarray               # (6, 6) with the extra sigmas added
     status: LoopStatus = "pending"
     weight: float = 1.0
+
+
+@dataclass
+class _Anchor:
+    robot: str
+    seq: int
+    T: np.ndarray                 # map-from-keyframe
+    cov: np.ndarray               # (6, 6) [rot, trans]
+
+
+#: The frame name of the component that holds the map anchors (no robot may be called this:
+#: robot ids are [A-Za-z0-9_-]).
+MAP_FRAME = "<map>"
 
 
 @dataclass
@@ -239,6 +267,8 @@ class FleetGraph:
         self.config = config or GraphConfig()
         self._robots: dict[str, _Robot] = {}
         self._loops: list[_Loop] = []
+        self._anchors: list[_Anchor] = []
+        self._anchors_pending = False               # anchors added since the last optimize
         self._isam = None
         self._estimate = None                       # gtsam.Values of the last optimize
         self._poses: dict[str, np.ndarray] = {}    # robot -> (estimated, 4, 4) in its `frame`
@@ -292,10 +322,37 @@ class FleetGraph:
         self._loops.append(_Loop(robot_a, int(seq_a), robot_b, int(seq_b), T, cov))
         self._gnc_pending += 1
 
+    def add_map_anchor(self, robot: str, seq: int, map_from_keyframe: np.ndarray, information: np.ndarray) -> None:
+        """Place keyframe ``seq`` of ``robot`` in the external map's frame (a prior-map
+        localisation): a prior factor ``map_from_keyframe`` with ``information`` ([rot,
+        trans]). Only with ``GraphConfig.map_frame == "anchors"``. Anchors are trusted (known
+        inliers for GNC): accept only verified localisations. The robot's component (and
+        everything loops join to it) moves into the map frame at the next optimize."""
+        if self.config.map_frame != "anchors":
+            raise ValueError("map anchors need GraphConfig(map_frame='anchors') (a prior map defines the frame)")
+        r = self._robots.get(robot)
+        if r is None or isinstance(seq, bool) or not isinstance(seq, (int, np.integer)) \
+                or not 0 <= int(seq) < len(r.odom):
+            raise ValueError(f"anchor ({robot!r}, {seq!r}) is not a keyframe of this graph")
+        T = _rigid(map_from_keyframe, "map_from_keyframe")
+        info = _spd(information, "information", 0.0)
+        if np.linalg.eigvalsh(info).min() <= 0:
+            raise ValueError("information must be positive definite")
+        cov = _spd(np.linalg.inv(info), "anchor covariance", self.config.min_sigma ** 2)
+        self._anchors.append(_Anchor(robot, int(seq), T, cov))
+        self._anchors_pending = True
+
+    @property
+    def anchors(self) -> list[tuple[str, int]]:
+        """(robot, seq) of every map anchor, in the order added."""
+        return [(a.robot, a.seq) for a in self._anchors]
+
     # ---- output --------------------------------------------------------------------------
 
     def merged(self) -> dict[str, bool]:
         """Robot -> whether it is in the map frame's component (as of the last optimize)."""
+        if self.config.map_frame == "anchors":
+            return {name: r.frame == MAP_FRAME for name, r in self._robots.items()}
         first = next(iter(self._robots), None)
         return {name: r.frame == first for name, r in self._robots.items()}
 
@@ -357,9 +414,9 @@ class FleetGraph:
         schedule (module docstring), a merge, or ``full`` asks for one."""
         new_kf = any(r.estimated < len(r.odom) for r in self._robots.values())
         new_loops = [lp for lp in self._loops if lp.status == "pending"]
-        if not (new_kf or new_loops or full):
+        if not (new_kf or new_loops or full or self._anchors_pending):
             return
-        if self._isam is None or full or self._merges(new_loops) or self._gnc_due():
+        if self._isam is None or full or self._anchors_pending or self._merges(new_loops) or self._gnc_due():
             self._resolve(judge=self.config.robust == "gnc")
         else:
             self._incremental(new_loops)
@@ -372,12 +429,24 @@ class FleetGraph:
         return self._gnc_pending >= need
 
     def _components(self, loops: list[_Loop]) -> dict[str, str]:
-        """Robot -> root robot (the earliest) of its component over the given loops."""
+        """Robot -> root robot (the earliest) of its component over the given loops, or
+        MAP_FRAME for the component that holds map anchors (one component: the map joins them)."""
         names = list(self._robots)
-        uf = _UnionFind(len(names))
+        uf = _UnionFind(len(names) + 1)
         for lp in loops:
             uf.union(self._robots[lp.robot_a].index, self._robots[lp.robot_b].index)
-        return {n: names[uf.find(i)] for i, n in enumerate(names)}
+        map_node = len(names)
+        for a in self._anchors:
+            uf.union(self._robots[a.robot].index, map_node)
+        return {n: MAP_FRAME if self._anchors and uf.find(i) == uf.find(map_node) else names[uf.find(i)]
+                for i, n in enumerate(names)}
+
+    def _anchor_factor(self, a: _Anchor):
+        import gtsam
+
+        r = self._robots[a.robot]
+        return gtsam.PriorFactorPose3(self._key(r, a.seq), gtsam.Pose3(a.T),
+                                      gtsam.noiseModel.Gaussian.Covariance(a.cov))
 
     def _merges(self, new_loops: list[_Loop]) -> bool:
         active = [lp for lp in self._loops if lp.status in ("provisional", "inlier")] + new_loops
@@ -454,6 +523,19 @@ class FleetGraph:
         for root in dict.fromkeys(comp.values()):
             members = [n for n in self._robots if comp[n] == root]
             done = {g for n, g in group.items() if n == root}
+            if root == MAP_FRAME:
+                # the map component: groups already in the map frame stay; the others are
+                # placed by their first anchor (then the rest by loops, below)
+                done = {MAP_FRAME} & {group[n] for n in members}
+                for a in self._anchors:
+                    g = group[a.robot]
+                    if g in done:
+                        continue
+                    M = a.T @ _inv_rigid(init[a.robot][a.seq])
+                    for n in members:
+                        if group[n] == g:
+                            init[n] = M @ init[n]
+                    done.add(g)
             while True:
                 proposals: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
                 for lp in loops:
@@ -524,6 +606,9 @@ class FleetGraph:
             r.frame = comp[name]
         for lp in active:
             graph.add(self._loop_factor(lp, self._kernel_for(lp)))
+        for a in self._anchors:
+            graph.add(self._anchor_factor(a))
+        self._anchors_pending = False
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(cfg.relinearize_threshold)
         params.relinearizeSkip = cfg.relinearize_skip
@@ -560,6 +645,8 @@ class FleetGraph:
                 graph.add(self._odometry_factor(r, i))
             for i in range(len(r.odom)):
                 values.insert(self._key(r, i), gtsam.Pose3(init[name][i]))
+        for a in self._anchors:      # trusted, like the odometry: known inliers
+            graph.add(self._anchor_factor(a))
         known = list(range(graph.size()))
         factors = [self._loop_factor(lp, False) for lp in loops]
         lm = gtsam.LevenbergMarquardtParams()

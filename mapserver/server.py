@@ -26,6 +26,12 @@ The worker, each turn
        loop closer -> candidates);
     3. publish MapUpdate (at most every ``publish_period_s``) and the Foxglove views.
 
+Load shedding: when more than ``shed_backlog`` admitted keyframes wait, only every k-th
+keyframe of a robot queries the loop databases (k grows with the backlog; journalled as the
+``kf`` op's ``propose``); the rest still join the graph and the databases, so later queries
+find them. Keyframes are never dropped; the per-robot ``shed_queries`` count says how many
+skipped their query.
+
 Rejection reasons (status ``rejected_messages``)
     ``bad_key``, ``malformed`` (not msgpack, truncated, empty), ``unsupported_version``,
     ``wrong_kind``, ``non_finite``, ``oversized``, ``invalid`` (any other protocol rule),
@@ -46,6 +52,16 @@ Determinism and --resume
     ``drop``  {id, reason}: a candidate given up (its scans could not be fetched)
     ``done``  {robot, seq}: the keyframe's candidates are all resolved or deferred
     ``opt``   {full}: graph.optimize(full)
+    ``loc``   {robot, seq, accepted, reason, T, inlier_ratio}: a prior-map localisation of a
+              keyframe (accepted: graph.add_map_anchor); re-applied on --resume, never re-run
+
+Prior map and other sessions (docs/MULTISESSION.md)
+    ``prior_map``: the prior map's frame is the map frame; a robot not yet placed is localised
+    (its dense scan, mapserver.prior_map) at its first keyframe and every ``retry_every``
+    keyframes after, one localisation per unit of work; ``map/localize`` answers single
+    keyframes on its own thread. ``merge_logs``: after --resume, other sessions' keyframes and
+    dense scans are taken in as if their robots sent them now and processed live.
+    ``archive_scans``: every keyframe's dense scan is fetched and logged, for later sessions.
 
     --resume reads the log in order, re-writes it into the new log, feeds the logged samples
     through the same ingest state (dedupe, gaps) without re-acknowledging them, loads the
@@ -114,12 +130,15 @@ log = logging.getLogger("mapserver")
 
 @dataclass(frozen=True)
 class ZenohConfig:
-    mode: Literal["peer", "client", "router"] = "peer"
-    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    mode: Literal["peer", "client", "router"] | None = "peer"   # None: the file's mode
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)          # (): the file's endpoints
     connect: tuple[str, ...] = ()
     multicast_scouting: bool = False         # off: explicit endpoints only (tests, deployments)
     #: Further (key, JSON5 value) settings, e.g. ("transport/auth/usrpwd/user", '"server"').
     extra: tuple[tuple[str, str], ...] = ()
+    #: A Zenoh configuration file applied first (e.g. the router.json5 of pinnet-fleet-access:
+    #: credentials, ACL, TLS keys); the fields above override it.
+    file: Path | None = None
 
 
 @dataclass(frozen=True)
@@ -134,6 +153,12 @@ class ServerConfig:
     inbox_max_bytes: int = 512 * 1024 * 1024
     max_held_per_robot: int = 256             # out-of-order keyframes held per robot
     max_backlog: int = 4096                   # admitted keyframes waiting for processing
+    #: Load shedding: while more than this many admitted keyframes wait, only every k-th
+    #: keyframe of a robot (k = 1 + backlog // shed_backlog) queries for loop candidates; the
+    #: others still enter the graph and the loop databases (and are found by later queries).
+    #: Consecutive keyframes a few metres apart see the same place, so recall degrades
+    #: gracefully while latency and memory stay bounded. 0 disables it.
+    shed_backlog: int = 32
     scan_timeout_s: float = 2.0
     scan_attempts: int = 5                    # fetch attempts per candidate before it is dropped
     scan_retry_s: float = 1.0                 # first retry delay, doubled per failed attempt
@@ -148,6 +173,19 @@ class ServerConfig:
     loops: Any = None                         # mapserver.loops.LoopConfig; None: its defaults (FPFH)
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
     progress: bool = False                    # progress bar on stderr while --resume replays
+    #: Other sessions' logs (--merge-log): after --resume, their keyframes and dense scans are
+    #: taken in as if their robots sent them now, and processed live (their decisions are
+    #: re-made in this map, against everything already in it). Robot names must not collide.
+    merge_logs: tuple[Path, ...] = ()
+    #: Fetch (and log) every keyframe's dense scan when it is processed, not only those of loop
+    #: candidates, so that a later session merged with this log (--resume / --merge-log) can
+    #: verify loops against any of its keyframes after its robots have gone.
+    archive_scans: bool = False
+    #: A prior map (mapserver.prior_map.PriorMapConfig): its frame is the map frame; arriving
+    #: robots are localised in it (an accepted pose anchors the robot's keyframe there) and
+    #: map/localize answers single keyframes. None: the first robot defines the map frame.
+    prior_map: Any = None
+    describer: str | None = None              # the robots' describer by name (checked against the prior map)
 
     def __post_init__(self) -> None:
         protocol.check_fleet_id(self.fleet, "fleet")
@@ -167,10 +205,16 @@ def zenoh_config(cfg: ZenohConfig):
     """The zenoh.Config for `cfg` (APIS.md §6 keys)."""
     import zenoh
 
-    c = zenoh.Config()
-    c.insert_json5("mode", json.dumps(cfg.mode))
-    c.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
-    c.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
+    if cfg.file is not None:
+        c = zenoh.Config.from_file(str(cfg.file))
+    else:
+        c = zenoh.Config()
+    if cfg.mode is not None:
+        c.insert_json5("mode", json.dumps(cfg.mode))
+    if cfg.listen or cfg.file is None:
+        c.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
+    if cfg.connect or cfg.file is None:
+        c.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
     c.insert_json5("scouting/multicast/enabled", "true" if cfg.multicast_scouting else "false")
     if not cfg.multicast_scouting:
         c.insert_json5("scouting/gossip/enabled", "false")
@@ -243,6 +287,11 @@ def conditioned_covariance(cov: np.ndarray) -> np.ndarray:
 # ---- small worker-side structures --------------------------------------------------------
 
 
+class _ResumeMismatch(ValueError):
+    """The log cannot be resumed faithfully with this configuration (e.g. it places robots in
+    a prior map and none is given): --resume stops with this message."""
+
+
 class _Inbox:
     """Bounded FIFO between Zenoh callbacks and the worker (never blocks a callback)."""
 
@@ -294,8 +343,11 @@ class _Robot:
     verified: int = 0
     rejected: int = 0                          # candidates that failed verification
     dropped: int = 0                           # candidates given up (scans unavailable)
+    shed: int = 0                              # keyframes that skipped their loop query (load)
     duplicates: int = 0
     scan_failures: int = 0
+    localizations: int = 0                     # prior-map localisation attempts
+    localized: int = 0                         # ... accepted (map anchors)
     last_seen: float | None = None             # unix seconds of the last valid sample / liveliness event
     connected: bool | None = None              # liveliness token present (None: never seen)
     outbox_len: int | None = None              # from its RobotStatus
@@ -348,7 +400,18 @@ class MapServer:
 
         self.config = config
         self.loop_config = config.loops or LoopConfig()
-        self.graph = FleetGraph(config.graph)
+        graph_config = config.graph
+        if config.prior_map is not None:  # the prior map's frame is the map frame
+            import dataclasses
+
+            graph_config = dataclasses.replace(graph_config, map_frame="anchors")
+        self.graph = FleetGraph(graph_config)
+        self.prior: Any = None                # mapserver.prior_map.PriorMap once started
+        self._localize_service: Any = None
+        self._localize_queryable: Any = None
+        self._loc_due: list[tuple[str, int]] = []   # keyframes to localise (worker units)
+        self._loc_last: dict[str, int] = {}          # robot -> seq of its last localisation attempt
+        self._anchored: set[str] = set()
         self.closer = LoopCloser(self.loop_config)
         self._inbox = _Inbox(config.inbox_max_items, config.inbox_max_bytes)
         self._robots: dict[str, _Robot] = {}
@@ -371,6 +434,7 @@ class MapServer:
         self._timing = {"keyframes_s": 0.0, "verify_s": 0.0, "optimize_s": 0.0, "scan_fetch_s": 0.0}
         self.resume_report: LogReadReport | None = None
         self.resumed_ops = 0
+        self.merged_logs: list[dict[str, Any]] = []
         self._replaying = False
         self._recorder: McapRecorder | None = None
         self._session: Any = None
@@ -401,6 +465,9 @@ class MapServer:
         resume = None if cfg.resume is None else Path(cfg.resume)
         if resume is not None and not resume.is_file():
             raise FileNotFoundError(f"--resume {resume}: no such log file")
+        for extra in cfg.merge_logs:
+            if not Path(extra).is_file():
+                raise FileNotFoundError(f"--merge-log {extra}: no such log file")
         in_place = resume is not None and record.resolve() == resume.resolve()
         if record.exists() and not (in_place or cfg.overwrite):
             raise FileExistsError(f"--record {record} exists; pass --resume {record} to continue it, "
@@ -408,10 +475,18 @@ class MapServer:
         target = record.with_name(record.name + ".resume-tmp") if in_place else record
         meta = {"fleet": cfg.fleet, "started": f"{time.time():.3f}", "resumed_from": str(resume or ""),
                 "schema_version": str(protocol.SCHEMA_VERSION)}
+        if cfg.prior_map is not None:  # before the log is opened: a bad map costs nothing
+            from mapserver.prior_map import PriorMap
+
+            self.prior = PriorMap.load(cfg.prior_map, cfg.describer, self.loop_config.dim)
+            meta["prior_map"] = str(cfg.prior_map.path)
         self._recorder = McapRecorder(target, cfg.recorder, overwrite=in_place or cfg.overwrite, metadata=meta)
         try:
             if resume is not None:
                 self._resume(resume)
+            for extra in cfg.merge_logs:
+                self._merge_log(Path(extra))
+            if resume is not None:
                 if in_place:
                     self._recorder.promote(record)
             self._warm_up()
@@ -456,6 +531,17 @@ class MapServer:
             s.liveliness().declare_subscriber(protocol.alive_wildcard(cfg.fleet), self._on_alive, history=True),
         ]
         self._status_queryable = s.declare_queryable(protocol.map_status_key(cfg.fleet), self._on_status_query)
+        if self.prior is not None:
+            from mapserver.prior_map import LocalizeService
+
+            key = protocol.map_localize_key(cfg.fleet)
+            self._localize_service = LocalizeService(self.prior, key, self._on_localize_reject)
+            self._localize_queryable = s.declare_queryable(key, self._localize_service.submit)
+
+    def _on_localize_reject(self, key: str, reason: str, error: str, data: bytes) -> None:
+        """A bad map/localize payload (the localisation thread): counted by the worker."""
+        head = data[: self.config.recorder.rejected_head_bytes]
+        self._inbox.put(("reject", key, (reason, error, head, len(data)), 0, time.time()), len(head) + 256)
 
     def stop(self) -> None:
         """Stop intake, finish queued work (up to drain_timeout_s), optimise fully, write the
@@ -477,11 +563,14 @@ class MapServer:
         try:
             self._finish()
         finally:
-            if self._status_queryable is not None:
-                try:
-                    self._status_queryable.undeclare()
-                except Exception:
-                    pass
+            for q in (self._status_queryable, self._localize_queryable):
+                if q is not None:
+                    try:
+                        q.undeclare()
+                    except Exception:
+                        pass
+            if self._localize_service is not None:
+                self._localize_service.stop()
             if self._recorder is not None:
                 self._recorder.close()
             if self._session is not None:
@@ -558,9 +647,13 @@ class MapServer:
                 "keyframes": r.keyframes, "acked": r.acked, "candidates": r.candidates, "verified": r.verified,
                 "rejected": r.rejected, "merged": bool(merged.get(name, False)), "last_seen": r.last_seen,
                 "connected": r.connected, "held": len(r.held), "duplicates": r.duplicates,
-                "dropped_candidates": r.dropped, "scan_failures": r.scan_failures, "outbox_len": r.outbox_len,
+                "dropped_candidates": r.dropped, "shed_queries": r.shed, "scan_failures": r.scan_failures,
+                "outbox_len": r.outbox_len,
                 "state": r.state,
             }
+            if self.prior is not None:
+                robots[name]["localizations"] = r.localizations
+                robots[name]["localized"] = r.localized
         snap = {
             "fleet": self.config.fleet,
             "robots": robots,
@@ -573,6 +666,10 @@ class MapServer:
             "errors": dict(self._errors),
             "uptime_s": round(time.time() - self._started_at, 3),
         }
+        if self.prior is not None:
+            snap["prior_map"] = {**self.prior.summary(), "anchors": len(self._anchored),
+                                 "localize_queries": None if self._localize_service is None
+                                 else self._localize_service.stats()}
         with self._snapshot_lock:
             self._snapshot = _jsonable(snap)
 
@@ -636,6 +733,9 @@ class MapServer:
                     self._ingest_status(item[1], item[2], item[3], item[4])
                 elif kind == "alive":
                     self._ingest_alive(item[1], item[2], item[4])
+                elif kind == "reject":
+                    reason, error, head, size = item[2]
+                    self._reject(item[1], reason, error, head, size)
             except Exception:
                 log.exception("error while ingesting a sample")
                 self._errors["ingest"] += 1
@@ -741,6 +841,9 @@ class MapServer:
     def _step(self) -> bool:
         """One unit of work; False when there was nothing to do."""
         now = time.monotonic()
+        if self._loc_due:
+            self._localize_keyframe(*self._loc_due.pop(0))
+            return True
         if self._current is not None:
             p = next((p for p in self._pending.values() if p.candidate.robot_a == self._current[0]
                       and p.candidate.seq_a == self._current[1] and not p.tried), None)
@@ -768,16 +871,75 @@ class MapServer:
 
     def _start_keyframe(self, kf: Keyframe) -> None:
         t0 = time.perf_counter()
-        candidates = self._journal({"op": "kf", "robot": kf.robot, "seq": kf.seq})
+        candidates = self._journal({"op": "kf", "robot": kf.robot, "seq": kf.seq, "propose": self._propose(kf)})
         for c in candidates or []:
             self._journal({"op": "cand", "id": self._next_cid, "robot_a": c.robot_a, "seq_a": c.seq_a,
                            "robot_b": c.robot_b, "seq_b": c.seq_b, "distance": float(c.distance),
                            "corr": np.asarray(c.correspondences, dtype=np.int64).tolist()})
         self._timing["keyframes_s"] += time.perf_counter() - t0
+        if self.config.archive_scans and not self._replaying:
+            self._scan(kf.robot, kf.seq)   # fetched and logged now, while the robot is there
+        if self.prior is not None and self._wants_localization(kf.robot, kf.seq):
+            self._loc_due.append((kf.robot, kf.seq))
         info = self._kf_info.get((kf.robot, kf.seq))
         if info is not None and self._recorder is not None:
             pose = self.graph.map_from_odom().get(kf.robot, np.eye(4)) @ kf.odom_pose
             self._recorder.record_view(keyframe_cloud_topic(kf.robot), point_cloud(info.map_points, pose, time.time_ns()))
+
+    # ---- prior map: placing robots in its frame ----------------------------------------------
+
+    def _placed(self, robot: str) -> bool:
+        return robot in self._anchored or bool(self.graph.merged().get(robot, False))
+
+    def _wants_localization(self, robot: str, seq: int) -> bool:
+        """At the robot's first keyframe, then every retry_every keyframes, until placed."""
+        if self._placed(robot):
+            return False
+        last = self._loc_last.get(robot)
+        return last is None or seq - last >= self.prior.config.retry_every
+
+    def _localize_keyframe(self, robot: str, seq: int) -> None:
+        """One localisation in the prior map (one unit of work); the outcome is journalled."""
+        t0 = time.perf_counter()
+        points = self._scan(robot, seq)
+        if points is None:
+            op: dict[str, Any] = {"op": "loc", "robot": robot, "seq": seq, "accepted": False,
+                                  "reason": "dense scan unavailable", "T": None, "inlier_ratio": None}
+        else:
+            try:
+                res = self.prior.localize(points)
+                op = {"op": "loc", "robot": robot, "seq": seq, "accepted": res.T is not None,
+                      "reason": "localised" if res.T is not None else "below the inlier-ratio threshold",
+                      "T": None if res.T is None else np.asarray(res.T, np.float64).reshape(-1).tolist(),
+                      "inlier_ratio": float(res.inlier_ratio)}
+            except Exception as exc:  # the localiser refused the scan: not placed this time
+                log.warning("localisation of (%s, %d) failed: %s", robot, seq, exc)
+                op = {"op": "loc", "robot": robot, "seq": seq, "accepted": False,
+                      "reason": f"localisation error: {type(exc).__name__}: {exc}"[:300], "T": None,
+                      "inlier_ratio": None}
+        self._timing["localize_s"] = self._timing.get("localize_s", 0.0) + time.perf_counter() - t0
+        self._journal(op)
+
+    def _apply_localization(self, op: Mapping[str, Any]) -> None:
+        robot, seq = str(op["robot"]), int(op["seq"])
+        self._loc_last[robot] = seq
+        r = self._robot(robot)
+        r.localizations += 1
+        if not op["accepted"]:
+            return
+        if self.prior is None:
+            raise _ResumeMismatch(f"the log places ({robot}, {seq}) in a prior map: resume it with --prior-map")
+        T = np.asarray(op["T"], dtype=np.float64).reshape(4, 4)
+        try:
+            self.graph.add_map_anchor(robot, seq, T, self.prior.config.anchor_information)
+        except ValueError as exc:
+            log.warning("graph refused map anchor %s: %s", op, exc)
+            self._errors["graph_anchor"] += 1
+            return
+        self._anchored.add(robot)
+        r.localized += 1
+        self._changed_since_full = True
+        self._loops_since_opt += 1     # optimise at the next opportunity, as after a loop
 
     def _attempt(self, p: _Pending) -> None:
         """Fetch both dense scans and verify; a failed fetch defers the candidate."""
@@ -877,7 +1039,7 @@ class MapServer:
     def _apply(self, op: Mapping[str, Any]) -> Any:
         kind = op["op"]
         if kind == "kf":
-            return self._apply_keyframe(str(op["robot"]), int(op["seq"]))
+            return self._apply_keyframe(str(op["robot"]), int(op["seq"]), bool(op.get("propose", True)))
         if kind == "cand":
             from mapserver.loops import LoopCandidate
 
@@ -902,6 +1064,8 @@ class MapServer:
             self._current = None
             self._since_opt += 1
             return None
+        if kind == "loc":
+            return self._apply_localization(op)
         if kind == "opt":
             self._since_opt = self._loops_since_opt = 0
             try:
@@ -913,8 +1077,16 @@ class MapServer:
             return None
         raise ValueError(f"unknown journal op {kind!r}")
 
-    def _apply_keyframe(self, robot: str, seq: int) -> list[Any]:
+    def _propose(self, kf: Keyframe) -> bool:
+        """False when this keyframe skips its loop query to shed load (ServerConfig.shed_backlog)."""
+        limit, backlog = self.config.shed_backlog, len(self._ready)
+        if limit <= 0 or backlog <= limit:
+            return True
+        return kf.seq % (1 + backlog // limit) == 0
+
+    def _apply_keyframe(self, robot: str, seq: int, propose: bool = True) -> list[Any]:
         r = self._robot(robot)
+        r.shed += not propose
         kf = next((k for k in self._ready if k.robot == robot and k.seq == seq), None)
         if kf is None:
             raise ValueError(f"journal names keyframe ({robot}, {seq}) that the log does not hold")
@@ -932,7 +1104,7 @@ class MapServer:
         desc = Description(np.array(kf.keypoints), np.array(kf.float_descriptors()), np.array(kf.scores), normals)
         try:
             # On replay the journal already holds the candidates: only store the description.
-            return self.closer.add_keyframe(robot, seq, desc, propose=not self._replaying)
+            return self.closer.add_keyframe(robot, seq, desc, propose=propose and not self._replaying)
         except ValueError as exc:  # the keyframe stays in the graph, without loop candidates
             log.warning("loop closer refused keyframe (%s, %d): %s", robot, seq, exc)
             self._errors["loop_closer"] += 1
@@ -1126,6 +1298,7 @@ class MapServer:
             "gnc_runs": getattr(self.graph, "gnc_runs", None),
             "loop_weights": self.graph.loop_weights(),
             "resume": None if self.resume_report is None else asdict(self.resume_report),
+            "merged_logs": self.merged_logs,
             "config": _config_dict(self.config),
         }
         (out / "report.json").write_text(json.dumps(_jsonable(report), indent=2) + "\n")
@@ -1148,6 +1321,8 @@ class MapServer:
                 rec.copy(msg)
                 try:
                     self._replay(msg)
+                except _ResumeMismatch:
+                    raise
                 except Exception:  # one unreadable record must not lose the rest of the log
                     log.exception("resume: skipping record on %s", msg.topic)
                     self._errors["resume"] += 1
@@ -1164,6 +1339,73 @@ class MapServer:
         self._map_dirty = True
         rec.commit(durable=True)
         log.info("resumed %s", reader.report.summary())
+
+    def _merge_log(self, path: Path) -> None:
+        """Take another session's log in (ServerConfig.merge_logs): its keyframes are admitted
+        as if their robots had just sent them (logged into this log, processed live after
+        start, so the new decisions are journalled here and --resume of THIS log is exact),
+        its dense scans go into the scan cache. Its journal, outputs and events are not
+        copied: that session's decisions are re-made in this map. ValueError when one of its
+        robots already has keyframes here, or it was recorded for another fleet or
+        describer."""
+        reader = LogReader(path)
+        rec = self._recorder
+        assert rec is not None
+        before = {n for n, r in self._robots.items() if r.next_seq or r.held}
+        self._replaying = True
+        bar = None
+        if self.config.progress:
+            from pinnet.progress import progress_bar
+
+            bar = progress_bar(path.stat().st_size, f"merge {path.name}", "B")
+        taken = 0
+        try:
+            for msg in reader:
+                if bar is not None:
+                    bar.update(len(msg.data) + 40)
+                meta = msg.metadata
+                kind = meta.get("kind")
+                if meta.get("direction") != "in" or kind not in ("Keyframe", "ScanReply"):
+                    continue
+                if meta.get("fleet") != self.config.fleet:
+                    raise ValueError(f"--merge-log {path}: recorded for fleet {meta.get('fleet')!r}, this "
+                                     f"server serves {self.config.fleet!r}")
+                robot = str(meta.get("robot", ""))
+                if robot in before:
+                    raise ValueError(f"--merge-log {path}: robot {robot!r} already has keyframes in this map "
+                                     "(from --resume or an earlier --merge-log); robot names of merged "
+                                     "sessions must not collide (replay them under another name, e.g. "
+                                     "pinnet-replay --session NAME)")
+                try:
+                    if kind == "Keyframe":
+                        kf = protocol.decode(msg.data, expected_kind="Keyframe")
+                        assert isinstance(kf, Keyframe)
+                        protocol.check_message_key(protocol.keyframe_key(self.config.fleet, robot, kf.seq), kf)
+                        if kf.descriptor_dim != self.loop_config.dim:
+                            raise ValueError(f"--merge-log {path}: descriptor dimension {kf.descriptor_dim}, this "
+                                             f"server expects {self.loop_config.dim} (use the same --describer)")
+                        r = self._robot(robot)
+                        r.last_seen = msg.log_time / 1e9
+                        if self._admit(r, kf) in ("ready", "held"):
+                            rec.copy(msg)
+                            self._release(r)
+                            taken += 1
+                    else:
+                        reply = protocol.decode(msg.data, expected_kind="ScanReply")
+                        assert isinstance(reply, ScanReply)
+                        rec.copy(msg)
+                        self._cache_scan(reply.robot, reply.seq, reply.points)
+                except ProtocolError:  # one unreadable record must not lose the rest of the log
+                    log.exception("merge: skipping record on %s", msg.topic)
+                    self._errors["merge"] += 1
+        finally:
+            self._replaying = False
+            if bar is not None:
+                bar.close()
+        self._map_dirty = True
+        rec.commit(durable=True)
+        self.merged_logs.append({"path": str(path), "keyframes": taken, "read": reader.report.summary()})
+        log.info("merged %s: %d keyframes to process", reader.report.summary(), taken)
 
     def _replay(self, msg: LoggedMessage) -> None:
         meta = msg.metadata

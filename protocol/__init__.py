@@ -49,6 +49,7 @@ from .messages import (
     Message,
     RobotStatus,
     ScanReply,
+    LocalizeRequest,
     ScanRequest,
 )
 from .routing import KEY_MESSAGE_KINDS, check_message_key, decode_at
@@ -65,6 +66,7 @@ __all__ = [
     "Keyframe",
     "ScanRequest",
     "ScanReply",
+    "LocalizeRequest",
     "MapUpdate",
     "KeyframePoses",
     "AcceptedLoop",

@@ -15,6 +15,7 @@ from .messages import (
     Ack,
     Keyframe,
     KeyframePoses,
+    LocalizeRequest,
     MapUpdate,
     Message,
     RobotStatus,
@@ -32,6 +33,7 @@ __all__ = [
     "example_accepted_loop",
     "example_robot_status",
     "example_ack",
+    "example_localize_request",
     "example_messages",
 ]
 
@@ -153,6 +155,11 @@ def example_ack(robot: str = "robot1", seq: int = 0) -> Ack:
     return Ack(robot=robot, seq=seq)
 
 
+def example_localize_request(*, num_points: int = 1000, seed: int = 0) -> LocalizeRequest:
+    rng = np.random.default_rng(seed)
+    return LocalizeRequest(points=rng.uniform(-50, 50, size=(num_points, 3)).astype(np.float32), voxel_size=0.4)
+
+
 def example_messages() -> list[Message]:
     """One valid message of every kind."""
     return [
@@ -163,4 +170,5 @@ def example_messages() -> list[Message]:
         example_accepted_loop(),
         example_robot_status(),
         example_ack(),
+        example_localize_request(),
     ]

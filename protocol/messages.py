@@ -55,6 +55,7 @@ __all__ = [
     "Message",
     "RobotStatus",
     "ScanReply",
+    "LocalizeRequest",
     "ScanRequest",
     "Wire",
 ]
@@ -281,6 +282,29 @@ class ScanReply(Message):
         return out
 
 
+@dataclass(frozen=True, eq=False, repr=False)
+class LocalizeRequest(Message):
+    """A single keyframe to localise in the server's prior map (a ``get`` on
+    ``pinnet/<fleet>/map/localize`` carries it): its dense scan, in the keyframe's own
+    (lidar) frame, as a ScanReply would carry it. The reply is JSON (see the server)."""
+
+    points: NDArray[np.float32] = field(metadata=_wire(Wire.ARRAY))  #: (N, 3)
+    voxel_size: float = field(metadata=_wire(Wire.FLOAT))  #: metres, > 0 (how it was downsampled)
+
+    @property
+    def num_points(self) -> int:
+        return int(self.points.shape[0])
+
+    def _checked(self) -> dict[str, Any]:
+        w = self.kind
+        out = {"voxel_size": check_float(self.voxel_size, f"{w}.voxel_size", positive=True)}
+        points = check_array(self.points, f"{w}.points", dtypes=("float32",), shape=("N", 3))
+        if points.shape[0] > limits.MAX_SCAN_POINTS:
+            fail(f"{w}.points", f"{points.shape[0]} points, at most MAX_SCAN_POINTS={limits.MAX_SCAN_POINTS}")
+        check_finite(points, f"{w}.points")
+        return out
+
+
 # ---- map ---------------------------------------------------------------------------------
 
 
@@ -474,7 +498,8 @@ class Ack(Message):
 
 #: Every top-level message type by its wire "kind".
 MESSAGE_TYPES: Final[Mapping[str, type[Message]]] = MappingProxyType(
-    {cls.kind: cls for cls in (Keyframe, ScanRequest, ScanReply, MapUpdate, AcceptedLoop, RobotStatus, Ack)}
+    {cls.kind: cls for cls in (Keyframe, ScanRequest, ScanReply, MapUpdate, AcceptedLoop, RobotStatus, Ack,
+                               LocalizeRequest)}
 )
 
 # The envelope keys must never be shadowed by a field.

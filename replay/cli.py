@@ -11,7 +11,9 @@ app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
 
 EPILOG = ("Examples:  pinnet-replay --sequences demo_out/robot0 demo_out/robot1 demo_out/robot2 --out replay_out "
           "--evaluate   |   pinnet-replay --sequences runs/* --odometry odometry.txt --out r2   |   "
-          "pinnet-replay --mcap replay_out/run.mcap --out rebuilt")
+          "pinnet-replay --mcap replay_out/run.mcap --out rebuilt   |   a second session joining the first: "
+          "pinnet-replay --mcap day1/run.mcap --sequences day2/robot0 --session day2 --out both --evaluate   |   "
+          "two recorded sessions: pinnet-replay --mcap day1/run.mcap --mcap day2/run.mcap --out both --evaluate")
 
 
 @app.command(epilog=EPILOG)
@@ -20,7 +22,13 @@ def replay(
                                                 "report.json, map.png, logs/."),
     sequences: list[Path] = typer.Option([], "--sequences", help="KITTI-layout sequence folders, one robot each "
                                                                  "(robot id = folder name)."),
-    mcap: Path | None = typer.Option(None, "--mcap", help="Rebuild a recorded run instead of streaming scans."),
+    mcap: list[Path] = typer.Option([], "--mcap", help="A recorded run (its run.mcap): rebuilt exactly. With "
+                                                       "--sequences, the new robots join it (a second session); "
+                                                       "repeated, the later runs are merged into the first. "
+                                                       "Sessions are aligned through inter-session loops."),
+    session: str | None = typer.Option(None, "--session", help="Name of this session: robot ids become "
+                                                               "NAME_<folder>, so they do not collide with the "
+                                                               "robots of a recorded session (--mcap)."),
     rate: str = typer.Option("max", "--rate", help="'max', or a factor of the sensor's real rate (1.0 = real time)."),
     odometry: str | None = typer.Option(None, "--odometry", help="Use each sequence's file NAME as that robot's "
                                                                  "odometry instead of KISS-ICP."),
@@ -42,10 +50,12 @@ def replay(
     for s in sequences:
         if not (s / "velodyne").is_dir():
             raise typer.BadParameter(f"{s} is not a KITTI-layout sequence (no velodyne/ folder)", param_hint="--sequences")
-    if mcap is not None and not mcap.is_file():
-        raise typer.BadParameter(f"{mcap} does not exist", param_hint="--mcap")
+    for m in mcap:
+        if not m.is_file():
+            raise typer.BadParameter(f"{m} does not exist", param_hint="--mcap")
     try:
-        cfg = ReplayConfig(out=out, sequences=tuple(sequences), mcap=mcap, rate=rate, odometry=odometry,
+        cfg = ReplayConfig(out=out, sequences=tuple(sequences), mcap=mcap[0] if mcap else None,
+                           merge_mcaps=tuple(mcap[1:]), session=session, rate=rate, odometry=odometry,
                            describer=describer, frames=frames, keyframe_distance=keyframe_distance,
                            evaluate=evaluate, fleet=fleet, timeout_s=timeout)
     except ValueError as exc:
@@ -78,7 +88,7 @@ def expand_variadic(argv: list[str], option: str = "--sequences") -> list[str]:
 
 def main() -> None:
     try:
-        app(args=expand_variadic(sys.argv[1:]))
+        app(args=expand_variadic(expand_variadic(sys.argv[1:]), "--mcap"))
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         sys.exit(130)

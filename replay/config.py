@@ -10,7 +10,16 @@ from pathlib import Path
 class ReplayConfig:
     out: Path
     sequences: tuple[Path, ...] = ()
-    mcap: Path | None = None               # rebuild a recorded run instead of streaming scans
+    mcap: Path | None = None               # a recorded run: rebuilt exactly (server --resume)
+    # Further recorded sessions (server --merge-log): their keyframes are re-processed into the
+    # map of `mcap`, so the sessions are aligned through inter-session loops.
+    merge_mcaps: tuple[Path, ...] = ()
+    # Prefix of this run's robot ids ("<session>_<folder>"), so that robots of a new session
+    # do not collide with those of the recorded one (same folder names, e.g. robot0).
+    session: str | None = None
+    # The server logs every keyframe's dense scan (server --archive-scans): a later session
+    # can then verify loops against this run's keyframes after its agents have gone.
+    archive_scans: bool = True
     fleet: str = "replay"
     rate: str = "max"                      # "max" or a factor of the sensor's real rate, e.g. "1.0"
     describer: str = "fpfh"
@@ -29,8 +38,20 @@ class ReplayConfig:
     server_args: tuple[str, ...] = field(default_factory=tuple)  # extra flags for the server
 
     def __post_init__(self) -> None:
-        if bool(self.sequences) == (self.mcap is not None):
-            raise ValueError("give either sequences or an MCAP file to replay")
+        if not self.sequences and self.mcap is None:
+            raise ValueError("give sequences, an MCAP file to replay, or both (a new session joining a recorded one)")
+        if self.merge_mcaps and self.mcap is None:
+            raise ValueError("merge_mcaps need a first MCAP (mcap) to merge into")
+        if self.session is not None:
+            import protocol
+
+            try:
+                protocol.check_robot_id(f"{self.session}_x", "session")
+            except protocol.ProtocolError as exc:
+                raise ValueError(f"--session {self.session!r}: use characters from [A-Za-z0-9_-]") from exc
+        names = self.robots
+        if len(set(names)) != len(names):
+            raise ValueError(f"two sequences would be the same robot ({', '.join(names)}): use distinct folder names")
         if self.rate != "max":
             try:
                 ok = float(self.rate) > 0
@@ -41,5 +62,16 @@ class ReplayConfig:
 
     @property
     def robots(self) -> list[str]:
-        """Robot ids: the sequence folder names (so poses/<folder>.txt)."""
-        return [Path(s).resolve().name for s in self.sequences]
+        """Robot ids: the sequence folder names (so poses/<folder>.txt), prefixed with
+        "<session>_" when a session name is given."""
+        prefix = f"{self.session}_" if self.session else ""
+        return [prefix + Path(s).resolve().name for s in self.sequences]
+
+    @property
+    def recorded(self) -> tuple[Path, ...]:
+        """Every recorded session given (mcap first, then merge_mcaps)."""
+        return (() if self.mcap is None else (self.mcap,)) + tuple(self.merge_mcaps)
+
+    @property
+    def multi_session(self) -> bool:
+        return len(self.recorded) + bool(self.sequences) > 1

@@ -52,9 +52,25 @@ def _agent_args(cfg: ReplayConfig, robot: str, seq: Path, endpoint: str) -> list
     return args + list(cfg.agent_args)
 
 
+def _check_new_robot_names(robots: list[str], status: dict, cfg: ReplayConfig) -> None:
+    """A new session's robots must not be robots the recorded sessions already hold: their
+    keyframe seqs would collide with the recorded ones (the server would take them as
+    duplicates)."""
+    known = {name for name, r in status.get("robots", {}).items() if r.get("acked", 0) or r.get("keyframes", 0)}
+    clash = sorted(set(robots) & known)
+    if clash:
+        hint = "choose another --session name" if cfg.session else "give this session a name with --session NAME"
+        raise ReplayError(f"robots {', '.join(clash)} already exist in the recorded session(s) "
+                          f"{', '.join(str(m) for m in cfg.recorded)}; {hint} (robot ids become NAME_<folder>)")
+
+
 def run_replay(cfg: ReplayConfig) -> dict:
     t0 = time.monotonic()
     out = cfg.out
+    for m in cfg.recorded:
+        if Path(m).resolve().parent == out.resolve():
+            raise ReplayError(f"--out {out} holds the recorded session {m} (and its agent trajectories, which a "
+                              "replay clears): write this run to another folder")
     out.mkdir(parents=True, exist_ok=True)
     # A replay starts from nothing: an agent resumes any outbox it finds (that is what makes it
     # lose nothing across restarts), so a second replay into the same folder must not find one.
@@ -74,10 +90,15 @@ def run_replay(cfg: ReplayConfig) -> dict:
                        "--status-every", "0", "--overwrite"]
         if cfg.mcap is not None:
             server_args += ["--resume", str(cfg.mcap)]
+        for extra in cfg.merge_mcaps:
+            server_args += ["--merge-log", str(extra)]
+        if cfg.archive_scans:
+            server_args += ["--archive-scans"]
         server = start("mapserver", "mapserver", server_args + list(cfg.server_args), logs)
         children.append(server)
         _wait_for_server(watch, server)
         robots = cfg.robots
+        _check_new_robot_names(robots, watch.server_status() or {}, cfg)
         for robot, seq in zip(robots, cfg.sequences):
             # On real robots each agent has its own CPU; here they share the server's. At --rate max
             # they would out-compete the one server worker (and gain nothing: their outboxes just
@@ -120,14 +141,25 @@ def _write_outputs(cfg: ReplayConfig, snap, status: dict, codes: dict, settled: 
     update = snap.map_update
     if update is None:
         raise ReplayError("no map update was received from the server")
-    robots = cfg.robots if cfg.sequences else sorted(update.keyframe_poses)
+    live = dict(zip(cfg.robots, cfg.sequences))
+    robots = list(live) + sorted(set(update.keyframe_poses) - set(live))
+    # Robots of the recorded sessions: where their own replay left its sequences and agent
+    # trajectories (sessions.json beside each MCAP), so that they get one pose per input frame
+    # and ground truth too. A plain rebuild (one MCAP, nothing else) keeps keyframe poses.
+    sessions = {r: {"sequence": str(Path(seq).resolve()), "trajectory": str((out / "agents" / r).resolve())}
+                for r, seq in live.items()}
+    recorded = recorded_sessions(cfg.recorded) if cfg.multi_session else {}
+    for r, info in recorded.items():
+        sessions.setdefault(r, info)
     poses, odometry, frame_of, line_of, frames = {}, {}, {}, {}, {}
     for robot in robots:
         kp = update.keyframe_poses.get(robot)
         if kp is None:
             continue
-        if cfg.sequences:
-            traj = read_agent_trajectory(out / "agents" / robot)
+        folder = out / "agents" / robot if robot in live else (
+            Path(recorded[robot]["trajectory"]) if robot in recorded else None)
+        if folder is not None:
+            traj = read_agent_trajectory(folder)
             poses[robot] = frame_poses(traj, np.asarray(kp.seqs), np.asarray(kp.poses))
             odometry[robot] = traj.odometry
             first = traj.first_frame
@@ -142,8 +174,9 @@ def _write_outputs(cfg: ReplayConfig, snap, status: dict, codes: dict, settled: 
     if cfg.mcap is not None:
         # a rebuilt run publishes no AcceptedLoop (its loops were decided when it was recorded):
         # take them from the server's export
-        loops = _exported_loops(out / "server" / "loops.jsonl")
+        loops = _exported_loops(out / "server" / "loops.jsonl", frame_of)
     write_loops(out, loops)
+    (out / "sessions.json").write_text(json.dumps({r: sessions[r] for r in poses if r in sessions}, indent=1))
     merged = {r: bool(update.merged.get(r, False)) for r in poses}
     kf_bytes = {r: sum(v.values()) for r, v in snap.keyframe_bytes.items()}
     n_kf = sum(len(v) for v in snap.keyframe_bytes.values())
@@ -163,18 +196,27 @@ def _write_outputs(cfg: ReplayConfig, snap, status: dict, codes: dict, settled: 
         "settled": settled, "exit_codes": codes, "wall_s": round(wall_s, 1),
         "config": {"describer": cfg.describer, "rate": cfg.rate, "keyframe_distance_m": cfg.keyframe_distance,
                    "odometry": cfg.odometry or "kiss-icp",
-                   "sequences": [str(s) for s in cfg.sequences], "mcap": str(cfg.mcap) if cfg.mcap else None},
+                   "sequences": [str(s) for s in cfg.sequences], "mcap": str(cfg.mcap) if cfg.mcap else None,
+                   "merge_mcaps": [str(m) for m in cfg.merge_mcaps], "session": cfg.session},
     }
     gt_aligned = None
-    if cfg.evaluate and cfg.sequences:
-        gt = ground_truth(dict(zip(cfg.robots, cfg.sequences)), frames)
+    # every robot whose sequence (ground truth) and per-frame trajectory are known: this run's,
+    # and in a multi-session run those of the recorded sessions too
+    evaluable = {r: Path(sessions[r]["sequence"]) for r in poses if r in sessions and r in odometry}
+    if cfg.evaluate and evaluable:
+        gt = ground_truth(evaluable, frames)
         if gt is None:
             report["evaluation"] = None
         else:
-            report["evaluation"] = evaluate(poses, odometry, gt, merged)
+            report["evaluation"] = evaluate({r: poses[r] for r in gt}, {r: odometry[r] for r in gt}, gt,
+                                            {r: merged[r] for r in gt})
+            report["evaluation"]["robots"] = sorted(gt)
+            report["evaluation"]["not_evaluated"] = sorted(set(poses) - set(gt))
             # GT moved into the estimate's frame for the picture
             A = np.linalg.inv(np.asarray(report["evaluation"]["alignment"]))
             gt_aligned = {r: A @ g for r, g in gt.items()}
+            if set(gt) != set(poses):
+                gt_aligned = None   # the plot shows ground truth for all robots or none
     plot_map(out / "map.png", poses, loops, line_of, merged, gt_aligned)
     (out / "report.json").write_text(json.dumps(report, indent=1, default=float))
     for line in summary_lines(report):
@@ -199,8 +241,43 @@ def _latency(snap) -> dict:
             "throughput_keyframes_per_s": float(len(lat) / span) if span > 0 else float("nan")}
 
 
-def _exported_loops(path: Path) -> list[dict]:
+def _exported_loops(path: Path, frame_of: dict | None = None) -> list[dict]:
     if not path.is_file():
         return []
+    frame_of = frame_of or {}
     rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-    return [{**r, "inter_robot": r["robot_a"] != r["robot_b"]} for r in rows if r.get("weight", 1.0) > 0]
+    out = []
+    for r in rows:
+        if r.get("weight", 1.0) <= 0:
+            continue
+        extra = {"inter_robot": r["robot_a"] != r["robot_b"]}
+        if frame_of:
+            extra["frame_a"] = frame_of.get(r["robot_a"], {}).get(r["seq_a"])
+            extra["frame_b"] = frame_of.get(r["robot_b"], {}).get(r["seq_b"])
+        out.append({**r, **extra})
+    return out
+
+
+def recorded_sessions(mcaps: tuple[Path, ...]) -> dict[str, dict[str, str]]:
+    """Robot -> {"sequence", "trajectory"} of the robots of earlier replays, from the
+    sessions.json each replay writes beside its run.mcap (earlier ones carried forward), or,
+    for a replay older than that file, from its report.json (robot = sequence folder name,
+    trajectory OUT/agents/<robot>). Robots with no such record are simply not listed."""
+    found: dict[str, dict[str, str]] = {}
+    for mcap in mcaps:
+        folder = Path(mcap).resolve().parent
+        listed: dict[str, dict[str, str]] = {}
+        try:
+            if (folder / "sessions.json").is_file():
+                listed = json.loads((folder / "sessions.json").read_text())
+            elif (folder / "report.json").is_file():
+                seqs = json.loads((folder / "report.json").read_text()).get("config", {}).get("sequences", [])
+                listed = {Path(s).name: {"sequence": s, "trajectory": str(folder / "agents" / Path(s).name)}
+                          for s in seqs}
+        except (ValueError, OSError, AttributeError):
+            continue
+        for robot, info in listed.items():
+            if isinstance(info, dict) and Path(str(info.get("trajectory", ""))).is_dir() \
+                    and Path(str(info.get("sequence", ""))).is_dir():
+                found.setdefault(robot, {"sequence": str(info["sequence"]), "trajectory": str(info["trajectory"])})
+    return found
