@@ -63,6 +63,11 @@ TE_OK, RE_OK = 0.3, 1.0        # m, deg: the issue's "localised"
 TE_WRONG, RE_WRONG = 2.0, 5.0  # beyond: a wrong pose (the registration recall's limits)
 OUTSIDE_GAP = 150.0            # m from every mapped position
 END_MARGIN = 30.0              # m of route at either end without queries
+# A query pose 1-2 m beside the lane can fall inside a parked car: every beam then ends within
+# the sensor's blind radius and the scan is empty (validation world 100: 1 of 20 queries, 0
+# points). No method localises that, so such queries are counted apart ("empty_scans"), not
+# scored.
+MIN_QUERY_POINTS = 1000
 
 
 def progress(msg: str) -> None:
@@ -122,6 +127,9 @@ def run_queries(loc: Localizer, scanner: Scanner, queries: list[tuple[str, np.nd
     recs = []
     for q, (kind, T) in enumerate(queries):
         scan = scanner.scan(T, base + q, 900.0 + 3.7 * q)
+        if len(scan) < MIN_QUERY_POINTS:
+            recs.append({"kind": "empty", "query_kind": kind, "points": int(len(scan))})
+            continue
         r = loc.localize(scan)
         cands = []
         for c in r.candidates:
@@ -136,6 +144,8 @@ def run_queries(loc: Localizer, scanner: Scanner, queries: list[tuple[str, np.nd
 
 
 def summarise(recs: list[dict], min_inlier_ratio: float) -> dict:
+    empty = sum(r["kind"] == "empty" for r in recs)
+    recs = [r for r in recs if r["kind"] != "empty"]
     inside = [r for r in recs if r["kind"] != "outside"]
     outside = [r for r in recs if r["kind"] == "outside"]
 
@@ -151,6 +161,7 @@ def summarise(recs: list[dict], min_inlier_ratio: float) -> dict:
             "inside_wrong_accepted": int(wrong_acc),
             "inside_best_candidate_right": float(np.mean([good(r) for r in inside])) if inside else float("nan"),
             "outside": len(outside), "outside_rejected": float(np.mean(rej_out)) if outside else float("nan"),
+            "empty_scans": int(empty),
             "time_ms_median": float(np.median(t)) if t else float("nan"),
             "time_ms_p90": float(np.percentile(t, 90)) if t else float("nan")}
 
@@ -159,6 +170,7 @@ def choose_threshold(recs: list[dict]) -> tuple[float, dict]:
     """The middle of the gap between the best inlier ratio of any wrong answer (out-of-map
     queries, in-map queries whose best candidate is wrongly posed) and the lowest of the
     correctly localised; if they overlap, the value with the fewest of both errors."""
+    recs = [r for r in recs if r["kind"] != "empty"]
     right = np.array([r["inlier_ratio"] for r in recs if r["kind"] != "outside" and r["te"] <= TE_OK
                       and r["re"] <= RE_OK])
     wrong = np.array([r["inlier_ratio"] for r in recs if r["kind"] == "outside"
@@ -225,9 +237,21 @@ def large(args) -> None:
     t_world = time.perf_counter() - t0
     streets = serpentine_route(world, [int(r) for r in args.map_rows.split(",")])
     submaps = SubmapConfig(stride=args.stride, radius=args.radius)
-    mapped, dmap, describer = build_map(world, streets, args.spacing, submaps, not args.quiet)
+    if args.load_map:   # a map saved by an earlier --save-map run (same seed, grid, rows, spacing)
+        from pinnet.localization.describers import describer_from_spec
+
+        dmap = DescriptorMap.load(args.load_map)
+        if dmap.submaps != submaps:
+            raise SystemExit(f"{args.load_map} was built with {dmap.submaps}, not {submaps}")
+        mapped = drive(world, streets, world.roads.half_width * 0.35, args.spacing, seed=0)
+        describer = describer_from_spec(dmap.describer)
+    else:
+        mapped, dmap, describer = build_map(world, streets, args.spacing, submaps, not args.quiet)
     if args.save_map:
         dmap.save(args.save_map)
+    if args.build_only:
+        print(json.dumps({"map": dmap.summary()}, indent=1))
+        return
     rng = np.random.default_rng([args.seed, 0xB16])
     queries = query_poses(world, streets, args.queries, rng, args.spacing)
     north = serpentine_route(world, [int(r) for r in args.outside_rows.split(",")])
@@ -245,9 +269,10 @@ def large(args) -> None:
         subset = queries if cfg.search == "coarse_to_fine" else queries[::max(1, len(queries) // args.exhaustive_queries)]
         progress(f"{name}: {len(subset)} queries")
         recs = run_queries(loc, scanner, subset, 30_000)
+        timed = [r for r in recs if r["kind"] != "empty"]
         results[name] = {"summary": summarise(recs, cfg.min_inlier_ratio),
-                         "stages_ms": {k: statistics.median([r["time_ms"][k] for r in recs])
-                                       for k in recs[0]["time_ms"]}}
+                         "stages_ms": {k: statistics.median([r["time_ms"][k] for r in timed])
+                                       for k in timed[0]["time_ms"]}}
         progress(json.dumps(results[name]))
     out = {"seed": args.seed, "grid": args.grid, "world_build_s": round(t_world, 1), "route_km": round(
         float(np.linalg.norm(np.diff(mapped.poses[:, :2, 3], axis=0), axis=1).sum()) / 1e3, 2),
@@ -279,6 +304,9 @@ def render(areas_json: dict | None, large_json: dict | None) -> str:
         s = a["all"]
         lines += [f"| **all** | | {s['inside']} | **{_pct(s['localised'])}** | {s['inside_wrong_accepted']} | "
                   f"{s['outside']} | **{_pct(s['outside_rejected'])}** | {s['time_ms_median'] / 1e3:.2f} s |", ""]
+        if s.get("empty_scans"):
+            lines += [f"{s['empty_scans']} drawn query pose(s) gave an empty scan (the sensor inside a parked car) "
+                      "and are not counted.", ""]
     if large_json:
         g, m = large_json, large_json["map"]
         lines += [f"Map of >= 1 km2: evaluation world {g['seed']} (town grid {g['grid']} junctions), one "
@@ -342,7 +370,9 @@ def main() -> None:
     g.add_argument("--grid", default="15x19", help="junctions, columns x rows")
     g.add_argument("--map-rows", default="0,3,6,9", help="grid rows the mapping drive follows")
     g.add_argument("--outside-rows", default="14,16,18", help="grid rows the out-of-map queries come from")
-    g.add_argument("--save-map", default=None)
+    g.add_argument("--save-map", default=None, help="save the descriptor map (npz) for a later --load-map")
+    g.add_argument("--load-map", default=None, help="descriptor map saved by --save-map with the same world settings")
+    g.add_argument("--build-only", action="store_true", help="build (and --save-map) the map, run no queries")
     g.add_argument("--json", default=None)
     d = sub.add_parser("docs", help="write the results block of docs/LOCALIZATION.md")
     d.add_argument("--areas", default=None)

@@ -30,7 +30,7 @@ KEY_MESSAGE_KINDS: Final[Mapping[KeyKind, frozenset[str] | None]] = MappingProxy
         KeyKind.MAP_UPDATE: frozenset({"MapUpdate"}),
         KeyKind.MAP_LOOPS: frozenset({"AcceptedLoop"}),
         KeyKind.MAP_STATUS: None,
-        KeyKind.MAP_LOCALIZE: None,
+        KeyKind.MAP_LOCALIZE: frozenset({"LocalizeRequest"}),   # the reply is JSON
     }
 )
 

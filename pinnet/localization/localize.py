@@ -18,9 +18,17 @@ Per query scan (no prior pose, no pose file):
       consistency clique -> SVD, ``pinnet.registration``) and a cheap dense check at the
       coarse pose: the fraction of the scan's structure voxels that land in an occupied
       ``overlap_voxel`` of the map;
-   d. the ``candidates`` (3, the paper's) with the highest coarse overlap go on.
+   d. the ``refine`` (10) with the highest coarse overlap get a quick GICP against the whole
+      map at 1 m (``quick_gicp``: 3 m then 1.5 m correspondences, ~20 ms a pose) and the
+      dense check again; poses within ``duplicate`` of a better one are dropped;
+   e. the ``candidates`` (3, the paper's) with the highest refined overlap go on.
 
-3. Each candidate: GICP of the scan against the dense map around its coarse pose, then the
+   Why so wide (b: 80, c: 32, d): on validation world 101 the right window's coarse step has
+   fewer consistent matches (7-14) than the best wrong window's (15-25), so by support it
+   ranked 5th to 77th for the queries the former 40 / 16 / 3 cascade lost; the dense check
+   at its coarse pose ranked it 0-2 among *all* windows, and after the quick GICP first.
+
+3. Each candidate: GICP of the scan against the dense map around its refined pose, then the
    inlier ratio of dense correspondences (the fraction of the scan's structure voxels with a
    map point within ``inlier_radius``; ``pinnet.registration.gicp.inlier_ratio``).
 4. The candidate with the highest inlier ratio wins; below ``min_inlier_ratio`` the scan is
@@ -63,10 +71,12 @@ class LocalizationConfig:
     exhaustive_limit: int = 2000          #   above this many windows
     coarse_spacing: float = 30.0          # m between the windows of the coarse level
     coarse_keep: int = 8                  # coarse windows whose neighbourhoods are searched in full
-    rescore: int = 40                     # step b
-    shortlist: int = 16                   # step c
-    candidates: int = 3                   # step d: windows that get GICP + the dense inlier ratio
+    rescore: int = 80                     # step b
+    shortlist: int = 32                   # step c
+    refine: int = 10                      # step d: coarse poses that get the quick GICP
+    candidates: int = 3                   # step e: poses that get GICP + the dense inlier ratio
     overlap_voxel: float = 0.5            # m, the coarse dense check's map occupancy grid
+    duplicate: tuple[float, float] = (1.0, 2.0)   # m, deg: two refined poses closer are one candidate
     min_inlier_ratio: float = 0.78        # below: not localisable
     inlier_radius: float = 0.5            # m, a dense correspondence
     target_margin: float = 15.0           # m added to the submap radius when cropping the map for GICP
@@ -74,13 +84,17 @@ class LocalizationConfig:
     rescoring: ScoringConfig = field(default_factory=lambda: ScoringConfig(top_matches=256))
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
     gicp: GicpConfig = field(default_factory=lambda: GicpConfig(max_correspondence_distances=(2.0, 1.0)))
+    # Step d, against the whole map at 1 m: wide correspondences so a coarse pose metres off
+    # (few, rough feature matches) still slides into place, few iterations (~20 ms a pose).
+    quick_gicp: GicpConfig = field(default_factory=lambda: GicpConfig(
+        voxel=1.0, num_neighbors=10, max_correspondence_distances=(3.0, 1.5), max_iterations=15))
 
     def __post_init__(self) -> None:
         if self.ranking not in ("consistency", "distance"):
             raise ValueError(f"ranking must be 'consistency' or 'distance', got {self.ranking!r}")
         if self.search not in ("auto", "exhaustive", "coarse_to_fine"):
             raise ValueError(f"search must be 'auto', 'exhaustive' or 'coarse_to_fine', got {self.search!r}")
-        if (self.candidates < 1 or self.shortlist < self.candidates or self.rescore < self.shortlist
+        if (self.candidates < 1 or self.shortlist < 1 or self.rescore < self.shortlist or self.refine < self.candidates
                 or not 0.0 <= self.min_inlier_ratio <= 1.0 or self.overlap_voxel <= 0):
             raise ValueError(f"invalid LocalizationConfig {self}")
 
@@ -115,6 +129,13 @@ class LocalizationResult:
         return self.T is not None
 
 
+def _close(A: np.ndarray, B: np.ndarray, max_t: float, max_r_deg: float) -> bool:
+    """Two poses within ``max_t`` m and ``max_r_deg`` deg of each other."""
+    R = A[:3, :3].T @ B[:3, :3]
+    angle = np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+    return bool(np.linalg.norm(A[:3, 3] - B[:3, 3]) <= max_t and angle <= max_r_deg)
+
+
 def _finite(x: float) -> float | None:
     return round(float(x), 6) if np.isfinite(x) else None
 
@@ -128,6 +149,7 @@ class Localizer:
         self._kdtree = None
         self._coarse_windows = None
         self._occupied = None
+        self._quick_target = None
 
     # ------------------------------------------------------------------------------------------
     def localize(self, scan: np.ndarray) -> LocalizationResult:
@@ -162,7 +184,7 @@ class Localizer:
             t2 = time.perf_counter()
             coarse = self._coarse(query, [int(w) for w in order], sc2, source)
             coarse.sort(key=lambda ct: (-ct[0].overlap, -ct[0].correspondences))
-            coarse = coarse[:cfg.candidates]
+            coarse = self._quick_refine(coarse[:cfg.refine], xyz, source)
         t3 = time.perf_counter()
         targets: list = []           # (centre, prepared map crop): candidates in one place share one
         done = [self._register(c, T, source, targets) for c, T in coarse]
@@ -231,6 +253,39 @@ class Localizer:
             return 0.0
         pos = np.minimum(np.searchsorted(occ, keys), len(occ) - 1)
         return float(np.mean(occ[pos] == keys))
+
+    def _coarse_map(self):
+        """The whole map prepared for the quick GICP (``quick_gicp.voxel``), computed once."""
+        if self._quick_target is None:
+            g = self.config.quick_gicp
+            self._quick_target = prepare_cloud(self.map.index.points, g.voxel, g.num_neighbors, g.num_threads)
+        return self._quick_target
+
+    def _quick_refine(self, coarse: list[tuple[Candidate, np.ndarray]], xyz: np.ndarray,
+                      source) -> list[tuple[Candidate, np.ndarray]]:
+        """Step d: a quick GICP of each coarse pose against the whole map at 1 m, the overlap
+        again at the refined pose, duplicates (within ``duplicate``) merged; the
+        ``candidates`` that overlap most go on to the full GICP."""
+        cfg = self.config
+        if not coarse:
+            return []
+        g = cfg.quick_gicp
+        small = prepare_cloud(xyz, g.voxel, g.num_neighbors, g.num_threads)
+        target = self._coarse_map()
+        refined = []
+        for cand, T in coarse:
+            Tq = gicp_refine(small, target, T, g).T
+            refined.append((replace(cand, overlap=self._overlap(source, Tq)), Tq))
+        refined.sort(key=lambda ct: (-ct[0].overlap, -ct[0].correspondences))
+        kept: list[tuple[Candidate, np.ndarray]] = []
+        max_t, max_r = cfg.duplicate
+        for cand, T in refined:
+            if any(_close(T, U, max_t, max_r) for _, U in kept):
+                continue
+            kept.append((cand, T))
+            if len(kept) == cfg.candidates:
+                break
+        return kept
 
     def _coarse(self, query: Description, windows: list[int], sc, source) -> list[tuple[Candidate, np.ndarray]]:
         """Steps c: the coarse pose (map-from-scan) of each window and its dense check."""
