@@ -206,7 +206,10 @@ class LoopCloser:
             key_id = len(self._key_ids)
             self._databases[robot].add(key_id, robot, seq, desc)
             self._key_ids[(robot, seq)] = key_id
-        self._descriptions[(robot, seq)] = desc
+        # kept for re-ranking and verification; descriptors that came as float16 (the wire's
+        # default) are kept as float16: lossless, and half the server's memory per keyframe
+        wire16 = np.asarray(description.descriptors).dtype == np.float16
+        self._descriptions[(robot, seq)] = replace(desc, descriptors=desc.descriptors.astype(np.float16)) if wire16 else desc
         return out
 
     def _best(self, robot: str, seq: int, desc: Description, other: str, hits: list, top: int) -> list[LoopCandidate]:

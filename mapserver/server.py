@@ -26,11 +26,10 @@ The worker, each turn
        loop closer -> candidates);
     3. publish MapUpdate (at most every ``publish_period_s``) and the Foxglove views.
 
-Load shedding: when more than ``shed_backlog`` admitted keyframes wait, only every k-th
-keyframe of a robot queries the loop databases (k grows with the backlog; journalled as the
-``kf`` op's ``propose``); the rest still join the graph and the databases, so later queries
-find them. Keyframes are never dropped; the per-robot ``shed_queries`` count says how many
-skipped their query.
+Load shedding: once more than ``shed_backlog`` admitted keyframes wait, keyframes skip their
+loop query (journalled as the ``kf`` op's ``propose``) until the backlog is down to half of
+it; they still join the graph and the databases, so later queries find them. Keyframes are
+never dropped; the per-robot ``shed_queries`` count says how many skipped their query.
 
 Rejection reasons (status ``rejected_messages``)
     ``bad_key``, ``malformed`` (not msgpack, truncated, empty), ``unsupported_version``,
@@ -153,11 +152,12 @@ class ServerConfig:
     inbox_max_bytes: int = 512 * 1024 * 1024
     max_held_per_robot: int = 256             # out-of-order keyframes held per robot
     max_backlog: int = 4096                   # admitted keyframes waiting for processing
-    #: Load shedding: while more than this many admitted keyframes wait, only every k-th
-    #: keyframe of a robot (k = 1 + backlog // shed_backlog) queries for loop candidates; the
-    #: others still enter the graph and the loop databases (and are found by later queries).
+    #: Load shedding: once more than this many admitted keyframes wait, keyframes skip their
+    #: loop query (they still enter the graph and the loop databases, so later queries find
+    #: them) until the backlog is down to half of it. Loop queries then use whatever time the
+    #: worker has to spare, and a keyframe waits at most about this many keyframes' ingest.
     #: Consecutive keyframes a few metres apart see the same place, so recall degrades
-    #: gracefully while latency and memory stay bounded. 0 disables it.
+    #: gracefully. 0 disables it.
     shed_backlog: int = 32
     scan_timeout_s: float = 2.0
     scan_attempts: int = 5                    # fetch attempts per candidate before it is dropped
@@ -418,6 +418,7 @@ class MapServer:
         self._ready: collections.deque[Keyframe] = collections.deque()
         self._kf_info: dict[tuple[str, int], _KeyframeInfo] = {}
         self._current: tuple[str, int] | None = None
+        self._shedding = False                 # load shedding on (ServerConfig.shed_backlog)
         self._pending: dict[int, _Pending] = {}
         self._next_cid = 0
         self._loops: list[_Loop] = []
@@ -1078,11 +1079,16 @@ class MapServer:
         raise ValueError(f"unknown journal op {kind!r}")
 
     def _propose(self, kf: Keyframe) -> bool:
-        """False when this keyframe skips its loop query to shed load (ServerConfig.shed_backlog)."""
+        """False when this keyframe skips its loop query to shed load (ServerConfig.shed_backlog:
+        on above the limit, off again at half of it, so the worker catches up in one go)."""
         limit, backlog = self.config.shed_backlog, len(self._ready)
-        if limit <= 0 or backlog <= limit:
+        if limit <= 0:
             return True
-        return kf.seq % (1 + backlog // limit) == 0
+        if self._shedding and backlog <= limit // 2:
+            self._shedding = False
+        elif not self._shedding and backlog > limit:
+            self._shedding = True
+        return not self._shedding
 
     def _apply_keyframe(self, robot: str, seq: int, propose: bool = True) -> list[Any]:
         r = self._robot(robot)
@@ -1101,7 +1107,7 @@ class MapServer:
         from pinnet.description import Description
 
         normals = None if kf.normals is None else np.array(kf.normals)
-        desc = Description(np.array(kf.keypoints), np.array(kf.float_descriptors()), np.array(kf.scores), normals)
+        desc = Description(np.array(kf.keypoints), np.array(kf.descriptors), np.array(kf.scores), normals)
         try:
             # On replay the journal already holds the candidates: only store the description.
             return self.closer.add_keyframe(robot, seq, desc, propose=propose and not self._replaying)
