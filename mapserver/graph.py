@@ -509,9 +509,31 @@ class FleetGraph:
         self._read_estimate(self._isam.calculateEstimate())
 
     def _read_estimate(self, est) -> None:
+        """All keyframe poses out of a gtsam.Values in one call (extractPose3: rows in key
+        order, which is robot then seq, see _key): reading them one by one cost more than the
+        iSAM2 step itself once the fleet's graph held thousands of keyframes."""
+        import gtsam
+
         self._estimate = est
-        self._poses = {name: np.stack([est.atPose3(self._key(r, i)).matrix() for i in range(r.estimated)])
-                       for name, r in self._robots.items() if r.estimated}
+        keys = np.asarray(est.keys(), dtype=np.uint64)
+        rows = gtsam.utilities.extractPose3(est)
+        if len(rows) != len(keys):   # other value types in the estimate: read pose by pose
+            self._poses = {name: np.stack([est.atPose3(self._key(r, i)).matrix() for i in range(r.estimated)])
+                           for name, r in self._robots.items() if r.estimated}
+            return
+        self._poses = {}
+        for name, r in self._robots.items():
+            if not r.estimated:
+                continue
+            first = int(np.searchsorted(keys, np.uint64(self._key(r, 0))))
+            sel = rows[first:first + r.estimated]
+            if len(sel) != r.estimated or int(keys[first + r.estimated - 1]) != self._key(r, r.estimated - 1):
+                raise RuntimeError(f"estimate lacks keyframes of robot {name}")
+            P = np.zeros((r.estimated, 4, 4))
+            P[:, :3, :3] = sel[:, :9].reshape(-1, 3, 3)
+            P[:, :3, 3] = sel[:, 9:]
+            P[:, 3, 3] = 1.0
+            self._poses[name] = P
 
     def _aligned_initial(self, comp: dict[str, str], loops: list[_Loop]) -> dict[str, np.ndarray]:
         """Every robot's poses in its (new) component root's frame, for a batch solve.

@@ -330,9 +330,15 @@ def point_cloud(points: np.ndarray, map_from_points: np.ndarray, log_time_ns: in
 
 def poses_in_frame(poses: np.ndarray, log_time_ns: int, frame_id: str = "map"):
     """foxglove.PosesInFrame of (M, 4, 4) map-from-keyframe poses."""
-    from foxglove.messages import PosesInFrame
+    from foxglove.messages import Pose, PosesInFrame, Quaternion, Vector3
+    from scipy.spatial.transform import Rotation
 
-    return PosesInFrame(timestamp=_timestamp(log_time_ns), frame_id=frame_id, poses=[_pose(p) for p in poses])
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    # one vectorised conversion: a fleet's trajectories hold tens of thousands of poses
+    quats = Rotation.from_matrix(poses[:, :3, :3]).as_quat().tolist() if len(poses) else []
+    return PosesInFrame(timestamp=_timestamp(log_time_ns), frame_id=frame_id, poses=[
+        Pose(position=Vector3(x=t[0], y=t[1], z=t[2]), orientation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]))
+        for t, q in zip(poses[:, :3, 3].tolist(), quats)])
 
 
 _ROBOT_COLOURS = [(0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84, 0.15, 0.16),
