@@ -3,6 +3,7 @@
     .venv/bin/python bench/localization.py areas --seeds 100-103 --records val.json   # tuning (validation)
     .venv/bin/python bench/localization.py areas --seeds 200-205 --json eval.json        # held-out evaluation
     .venv/bin/python bench/localization.py large --seed 200 --json large.json           # >= 1 km2, evaluation
+    #   or build once (--save-map m.npz --build-only), then query it (--load-map m.npz)
     .venv/bin/python bench/localization.py docs --areas eval.json --large large.json     # docs/LOCALIZATION.md
 
 ``areas``: per world, one mapping drive (HDL-64, a scan every ``--spacing`` m, accumulated into a

@@ -106,7 +106,6 @@ def serpentine_route(world, rows: list[int]) -> list[int]:
     west-east and east-west, joined by shortest paths: a drive that covers a band of the grid."""
     from scipy.sparse.csgraph import dijkstra
 
-    nodes = world.roads.nodes
     # Grid junctions come column-major from the generator; rank them by y within each column.
     cols = world.style.grid_cols
     n_grid = world.style.grid_cols * world.style.grid_rows
