@@ -141,13 +141,13 @@ def publish(a: argparse.Namespace) -> None:
     print(json.dumps({"robot": a.robot, "made": len(sizes), "unacked": len(outbox.pending()),
                       "keyframes_sent": service.keyframes_sent}), flush=True)
     # keep serving scan requests until told to stop (the server may still verify our candidates)
-    try:
-        while True:
-            time.sleep(1.0)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        service.stop()
+    import signal
+    import threading
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop.wait()
+    service.stop()
 
 
 # ---- run ---------------------------------------------------------------------------------
@@ -225,7 +225,7 @@ def run(a: argparse.Namespace) -> None:
     finally:
         results = {}
         for r, p in pubs.items():
-            p.send_signal(signal.SIGINT)
+            p.send_signal(signal.SIGTERM)
         for r, p in pubs.items():
             try:
                 line = p.communicate(timeout=30)[0].decode().strip().splitlines()
@@ -233,7 +233,9 @@ def run(a: argparse.Namespace) -> None:
             except (subprocess.TimeoutExpired, ValueError):
                 p.kill()
                 results[r] = None
-        codes = stop([server])
+        t_stop = time.monotonic()
+        codes = stop([server], timeout_s=a.stop_timeout)     # SIGTERM: final full solve + exports
+        shutdown_s = round(time.monotonic() - t_stop, 1)
         watch.close()
     lat = [snap.latency_s[k] for k in sorted(snap.latency_s, key=lambda k: snap.first_seen[k])]
     third = len(lat) // 3
@@ -258,7 +260,7 @@ def run(a: argparse.Namespace) -> None:
         "rejected_messages": final_status.get("rejected_messages", {}),
         "loops": final_status.get("loops"),
         "candidates": sum(v.get("candidates", 0) for v in robots_status.values()) // 1,
-        "wall_s": round(time.monotonic() - t0, 1), "exit_codes": codes,
+        "wall_s": round(time.monotonic() - t0, 1), "exit_codes": codes, "server_shutdown_s": shutdown_s,
         "server_timing_s": server_report.get("timing_s"), "samples": samples,
     }
     (out / "soak.json").write_text(json.dumps(result, indent=2) + "\n")
@@ -340,6 +342,7 @@ def main() -> None:
     ru.add_argument("--sample", type=float, default=10.0, help="s between samples")
     ru.add_argument("--drain-s", type=float, default=600.0, help="s to wait for acks after the last keyframe")
     ru.add_argument("--server-arg", action="append", default=[], help="extra pinnet-mapserver argument")
+    ru.add_argument("--stop-timeout", type=float, default=900.0, help="s the server may take to shut down")
     do = sub.add_parser("docs")
     do.add_argument("--result", required=True)
     do.add_argument("--command", default="bench/soak.py prepare --robots 10 --minutes 10 && bench/soak.py run")
