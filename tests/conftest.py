@@ -799,3 +799,20 @@ def localization_area(tmp_path_factory):
     outside = (scanner.scan(far.poses[k], 20_000, 900.0), far.poses[k])
     return SimpleNamespace(world=world, dmap=dmap, map_path=map_path, map_seq=root / "map_drive",
                            queries=queries, outside=outside)
+
+
+# ---- protocol fuzzing: shared by the hostile-input tests ----------------------------------
+
+def decode_or_protocol_error(data, **kwargs):
+    """protocol.decode(); a ProtocolError is fine, anything else fails the test, and accepted
+    input must be a fully valid message."""
+    import protocol
+
+    try:
+        msg = protocol.decode(data, **kwargs)
+    except protocol.ProtocolError as exc:
+        assert "internal error" not in str(exc), str(exc)
+        assert str(exc), "a ProtocolError must say what is wrong"
+        return None
+    msg.validate()
+    return msg

@@ -15,6 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import protocol
+from conftest import decode_or_protocol_error
 from protocol import ProtocolError, examples
 
 # Numeric warnings from hostile values (overflow in a check) would be bugs too.
@@ -27,19 +28,6 @@ KEYFRAME = examples.example_keyframe(num_keypoints=8, descriptor_dim=4)
 BLOB = protocol.encode(KEYFRAME)
 BODY: dict[str, Any] = msgpack.unpackb(BLOB)
 ARRAY_FIELDS = sorted(k for k, v in BODY.items() if isinstance(v, dict))
-
-
-def decode_or_protocol_error(data: object, **kwargs: Any) -> protocol.Message | None:
-    """decode(); a ProtocolError is fine, anything else fails the test."""
-    try:
-        msg = protocol.decode(data, **kwargs)  # type: ignore[arg-type]
-    except ProtocolError as exc:
-        assert "internal error" not in str(exc), str(exc)
-        assert str(exc), "a ProtocolError must say what is wrong"
-        return None
-    # Accepted input must be a fully valid message.
-    msg.validate()
-    return msg
 
 
 msgpack_values = st.recursive(
