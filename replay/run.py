@@ -126,7 +126,9 @@ def run_replay(cfg: ReplayConfig) -> dict:
             _say(f"replay: not settled within {cfg.timeout_s:.0f} s; writing what there is")
         final_status = watch.server_status() or {}
         codes = stop(children[1:])           # agents first (they hold nothing the server needs now)
-        codes.update(stop(children[:1]))     # then the server: it writes its exports on SIGTERM
+        # then the server: on SIGTERM it re-solves the whole graph and writes its exports, which
+        # grows with the map (75 s at 10 k keyframes in bench/soak.py), so it gets time for it
+        codes.update(stop(children[:1], timeout_s=600.0))
         snap = watch.snapshot()
     finally:
         leftovers = [c for c in children if c.proc.poll() is None]
