@@ -245,6 +245,8 @@ def provision(fleet: FleetFile, out: Path, tls: bool = False, rotate: bool = Fal
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise AccessError(f"--out {out} exists and is not a folder")
+    if not out.exists():
+        out.mkdir(parents=True, mode=0o700)     # a folder of secrets: private from the start
     users_path = out / "users.txt"
     old = {} if rotate else read_users(users_path)
     wanted = [fleet.server_user] + [r.user for r in fleet.robots]

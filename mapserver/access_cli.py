@@ -32,6 +32,8 @@ def access(
         fleet = load_fleet_file(fleet_file)
         if tls and not all(e.startswith("tls/") for e in (*fleet.listen, *fleet.connect)):
             raise AccessError("--tls: every listen and connect endpoint in the fleet file must be tls/HOST:PORT")
+        if not tls and any(e.startswith("tls/") for e in (*fleet.listen, *fleet.connect)):
+            raise AccessError("the fleet file has tls/ endpoints: add --tls to make the certificates")
         done = provision(fleet, out, tls=tls, rotate=rotate)
     except AccessError as exc:
         typer.echo(f"pinnet-fleet-access: error: {exc}", err=True)

@@ -153,3 +153,19 @@ def test_clients_without_the_right_password_or_the_fleet_ca_are_refused(secured)
         with pytest.raises(Exception):
             _open(config).close()
             pytest.fail(f"{name}: connected")
+
+
+def test_the_cli_writes_the_files_and_refuses_tls_endpoints_without_tls(tmp_path):
+    from typer.testing import CliRunner
+
+    from mapserver.access_cli import app
+
+    path = _fleet_file(tmp_path, 7447)                       # tls/ endpoints
+    refused = CliRunner().invoke(app, [str(path), "--out", str(tmp_path / "s")])
+    assert refused.exit_code == 2 and "add --tls" in refused.output
+    plain = tmp_path / "plain.toml"
+    plain.write_text(path.read_text().replace("tls/", "tcp/"))
+    done = CliRunner().invoke(app, [str(plain), "--out", str(tmp_path / "p")])
+    assert done.exit_code == 0, done.output
+    assert (tmp_path / "p").stat().st_mode & 0o077 == 0
+    assert sorted(p.name for p in (tmp_path / "p" / "robots").iterdir()) == ["r1.json5", "r2.json5", "robot0.json5"]
