@@ -1,0 +1,98 @@
+"""How far is a PinNet checkpoint from the real-pair acceptance? (issue: PinNet descriptors)
+
+    .venv/bin/python bench/real_pair_probe.py --checkpoint runs/cpu-b/checkpoint.pt   # a training checkpoint
+    .venv/bin/python bench/real_pair_probe.py --weights pinnet/weights/pinnet-cpu.pt    # shipped weights
+    .venv/bin/python bench/real_pair_probe.py --untrained                               # the baseline
+
+The real 32-beam pair in tests/data/small_gicp_pair (a sensor never trained on): the source
+is rotated by a random yaw (0-360 deg) and shifted by up to 5 m in the plane, both scans are
+described, the top-256 descriptor correspondences (eq. 3's s smallest distances) go into a
+plain SVD -- no outlier rejection, no GICP -- and the pose is compared with the reference.
+The acceptance asks for 0.5 m / 3 deg; this prints every trial and the fraction within it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from pinnet.datasets import load_scan  # noqa: E402
+from pinnet.registration.matching import match_descriptors  # noqa: E402
+
+
+def load_net(a: argparse.Namespace):
+    import torch
+
+    from pinnet.model import PinNet
+
+    if a.weights:
+        return PinNet.load(a.weights), "weights"
+    if a.untrained:
+        return PinNet.from_config(a.preset, seed=0).eval(), "untrained"
+    state = torch.load(a.checkpoint, map_location="cpu", weights_only=False)
+    net = PinNet.from_config(a.preset)
+    net.load_state_dict(state["model"])
+    return net.eval(), f"training step {state['step']}"
+
+
+def svd(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """Least-squares rigid T with Q ~ T P (Kabsch, reflection-safe)."""
+    pc, qc = P.mean(0), Q.mean(0)
+    U, _, Vt = np.linalg.svd((P - pc).T @ (Q - qc))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    T = np.eye(4)
+    T[:3, :3] = Vt.T @ D @ U.T
+    T[:3, 3] = qc - T[:3, :3] @ pc
+    return T
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--checkpoint", help="a `pinnet train` checkpoint.pt")
+    g.add_argument("--weights", help="a PinNet.save() weights file")
+    g.add_argument("--untrained", action="store_true", help="a freshly initialised network (the baseline)")
+    p.add_argument("--preset", default="cpu")
+    p.add_argument("--pair", default=str(REPO / "tests" / "data" / "small_gicp_pair"))
+    p.add_argument("--trials", type=int, default=10)
+    p.add_argument("--seed", type=int, default=0)
+    a = p.parse_args()
+    import torch
+
+    net, what = load_net(a)
+    pair = Path(a.pair)
+    src, tgt = load_scan(pair / "source.ply")[:, :3], load_scan(pair / "target.ply")[:, :3]
+    T_ref = np.loadtxt(pair / "T_target_source.txt").reshape(4, 4)
+    with torch.no_grad():
+        b = net.describe(tgt)
+    rng = np.random.default_rng(a.seed)
+    ok, errors = 0, []
+    for trial in range(a.trials):
+        yaw = rng.uniform(0, 2 * np.pi)
+        G = np.eye(4)
+        G[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+        G[:2, 3] = rng.uniform(-5, 5, 2)
+        with torch.no_grad():
+            d = net.describe(src @ G[:3, :3].T + G[:3, 3])
+        m = match_descriptors(d.descriptors, b.descriptors, 256, "topk")
+        T = svd(d.keypoints[m.source_idx].astype(np.float64), b.keypoints[m.target_idx].astype(np.float64))
+        E = np.linalg.inv(T_ref @ np.linalg.inv(G)) @ T
+        te = float(np.linalg.norm(E[:3, 3]))
+        re = float(np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1))))
+        ok += te <= 0.5 and re <= 3.0
+        errors.append((te, re))
+        print(f"trial {trial}: TE {te:.2f} m, RE {re:.1f} deg ({len(d)} / {len(b)} keypoints)")
+    te_med, re_med = np.median(np.array(errors), axis=0)
+    print(f"{what}: {ok} / {a.trials} within 0.5 m / 3 deg; median TE {te_med:.2f} m, RE {re_med:.1f} deg")
+
+
+if __name__ == "__main__":
+    main()
