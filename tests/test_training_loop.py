@@ -46,6 +46,23 @@ def test_training_writes_weights_that_load_for_inference(pairs_file, tmp_path):
     assert model.cfg.descriptor_dim == 32
 
 
+def test_the_best_validated_weights_are_kept_apart_and_survive_a_resume(pairs_file, tmp_path):
+    import json
+
+    from pinnet.model import PinNet
+
+    train(_cfg(pairs_file, tmp_path / "run", 4), progress=False)
+    rows = [r for r in csv.DictReader((tmp_path / "run" / "train_log.csv").open()) if r["val_corr_inliers"]]
+    best = json.loads((tmp_path / "run" / "best.json").read_text())
+    scores = [float(r["val_corr_inliers"]) for r in rows]
+    assert best["val_corr_inliers"] == pytest.approx(max(scores))
+    assert best["step"] == int(rows[scores.index(max(scores))]["step"])
+    assert PinNet.load(tmp_path / "run" / "best.pt").cfg.descriptor_dim == 32
+    train(_cfg(pairs_file, tmp_path / "run", 6), resume=True, progress=False)
+    again = json.loads((tmp_path / "run" / "best.json").read_text())
+    assert again["val_corr_inliers"] >= best["val_corr_inliers"]   # a resume never forgets the best
+
+
 def test_resume_without_a_checkpoint_says_so(pairs_file, tmp_path):
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         train(_cfg(pairs_file, tmp_path / "none", 2), resume=True, progress=False)

@@ -162,6 +162,9 @@ def _train(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
     def elapsed() -> float:
         return elapsed0 + time.perf_counter() - t0
 
+    best_path = out / "best.json"
+    best: dict = json.loads(best_path.read_text()) if resume and best_path.is_file() else {}
+
     def checkpoint() -> None:
         save_checkpoint(ckpt_path, model=model, optimizer=opt, scheduler=sched, step=step, rng=rng,
                         extra={"elapsed_s": elapsed(), "config": asdict(cfg)})
@@ -194,6 +197,12 @@ def _train(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
                     row[k] = np.mean(running[k]) if k in running else ""
                 if val_set is not None and (step % cfg.val_every == 0 or step == cfg.steps):
                     row["val_loss"], row["val_corr_inliers"] = _validate(model, loss_fn, val_set, cfg)
+                    # the best validated state is kept apart: a later turn for the worse (a loss
+                    # term switched on, a too-high rate) must not overwrite it
+                    if row["val_corr_inliers"] > best.get("val_corr_inliers", -1.0):
+                        best.update(step=step, val_corr_inliers=float(row["val_corr_inliers"]))
+                        model.save(out / "best.pt", step=step, val_corr_inliers=best["val_corr_inliers"])
+                        (out / "best.json").write_text(json.dumps(best) + "\n")
                 log.writerow(row)
                 log_file.flush()
                 running.clear()
