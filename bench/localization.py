@@ -58,7 +58,7 @@ from pinnet.localization.simulated import (  # noqa: E402
     serpentine_route,
 )
 from pinnet.localization.submaps import SubmapConfig  # noqa: E402
-from pinnet.training.splits import EVALUATION_SEEDS, VALIDATION_SEEDS  # noqa: E402
+from pinnet.training.splits import EVALUATION_SEEDS, VALIDATION_SEEDS, parse_seeds  # noqa: E402
 
 TE_OK, RE_OK = 0.3, 1.0        # m, deg: the "localised"
 TE_WRONG, RE_WRONG = 2.0, 5.0  # beyond: a wrong pose (the registration recall's limits)
@@ -73,14 +73,6 @@ MIN_QUERY_POINTS = 1000
 
 def progress(msg: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
-
-
-def _seeds(text: str) -> list[int]:
-    out = []
-    for part in text.split(","):
-        a, _, b = part.partition("-")
-        out += list(range(int(a), int(b or a) + 1))
-    return out
 
 
 def query_poses(world, streets, n: int, rng: np.random.Generator, spacing: float) -> list[tuple[str, np.ndarray]]:
@@ -191,7 +183,7 @@ def choose_threshold(recs: list[dict]) -> tuple[float, dict]:
 def areas(args) -> None:
     from pinnet.simulator import World
 
-    seeds = _seeds(args.seeds)
+    seeds = parse_seeds(args.seeds)
     styles = args.styles.split(",")
     if args.records and not all(s in VALIDATION_SEEDS for s in seeds):
         raise SystemExit("--records (threshold tuning) takes validation worlds only (seeds 100-199)")

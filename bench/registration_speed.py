@@ -49,6 +49,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable without
 from pinnet.datasets import load_scan  # noqa: E402
 from pinnet.describers import FPFHDescriber, fpfh_ransac_icp  # noqa: E402
 from pinnet.evaluation import registration_errors  # noqa: E402
+from pinnet.training.splits import parse_seeds  # noqa: E402
 from pinnet.registration import (  # noqa: E402
     RegistrationConfig,
     RobustConfig,
@@ -227,14 +228,6 @@ def _span(seeds: list[int]) -> str:
     return ",".join(map(str, seeds))
 
 
-def _seeds(text: str) -> list[int]:
-    out = []
-    for part in text.split(","):
-        a, _, b = part.partition("-")
-        out += list(range(int(a), int(b or a) + 1))
-    return out
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--trials", type=int, default=100)
@@ -247,7 +240,7 @@ def main() -> None:
     ap.add_argument("--eval-seeds", default="", help="also report verification on held-out worlds (200-299); "
                     "evaluation only, never tuned on")
     args = ap.parse_args()
-    seeds = _seeds(args.seeds)
+    seeds = parse_seeds(args.seeds)
     describer = FPFHDescriber()
     cfg = RegistrationConfig()
     t_start = time.perf_counter()
@@ -265,7 +258,7 @@ def main() -> None:
     if not args.skip_verification:
         section_verification(seeds, describer, cfg, args.pairs)
         if args.eval_seeds:
-            section_verification(_seeds(args.eval_seeds), describer, cfg, args.pairs)
+            section_verification(parse_seeds(args.eval_seeds), describer, cfg, args.pairs)
     print(f"\n(total {time.perf_counter() - t_start:.0f} s)")
 
 

@@ -28,7 +28,6 @@ import argparse
 import json
 import os
 import re
-import statistics
 import subprocess
 import sys
 import time
@@ -259,7 +258,7 @@ def run(a: argparse.Namespace) -> None:
         "max_queue": max((s["queue"] or 0) for s in samples) if samples else None,
         "rejected_messages": final_status.get("rejected_messages", {}),
         "loops": final_status.get("loops"),
-        "candidates": sum(v.get("candidates", 0) for v in robots_status.values()) // 1,
+        "candidates": sum(v.get("candidates", 0) for v in robots_status.values()),
         "wall_s": round(time.monotonic() - t0, 1), "exit_codes": codes, "server_shutdown_s": shutdown_s,
         "server_timing_s": server_report.get("timing_s"), "samples": samples,
     }

@@ -43,7 +43,7 @@ import re
 import secrets
 import subprocess
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from protocol import check_fleet_id, check_robot_id
@@ -76,7 +76,6 @@ class FleetFile:
     server_user: str = "mapserver"
     tls_hosts: tuple[str, ...] = ("localhost", "127.0.0.1")
     tls_days: int = 825                     # what browsers and most TLS stacks still accept
-    extra: dict = field(default_factory=dict, compare=False)
 
 
 def _strings(value: object, what: str) -> tuple[str, ...]:

@@ -872,7 +872,7 @@ class MapServer:
 
     def _start_keyframe(self, kf: Keyframe) -> None:
         t0 = time.perf_counter()
-        candidates = self._journal({"op": "kf", "robot": kf.robot, "seq": kf.seq, "propose": self._propose(kf)})
+        candidates = self._journal({"op": "kf", "robot": kf.robot, "seq": kf.seq, "propose": self._propose()})
         for c in candidates or []:
             self._journal({"op": "cand", "id": self._next_cid, "robot_a": c.robot_a, "seq_a": c.seq_a,
                            "robot_b": c.robot_b, "seq_b": c.seq_b, "distance": float(c.distance),
@@ -1078,7 +1078,7 @@ class MapServer:
             return None
         raise ValueError(f"unknown journal op {kind!r}")
 
-    def _propose(self, kf: Keyframe) -> bool:
+    def _propose(self) -> bool:
         """False when this keyframe skips its loop query to shed load (ServerConfig.shed_backlog:
         on above the limit, off again at half of it, so the worker catches up in one go)."""
         limit, backlog = self.config.shed_backlog, len(self._ready)

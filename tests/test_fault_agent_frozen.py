@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import agent_wait_for, free_tcp_endpoint, query_map_status, zenoh_peer
+from conftest import agent_wait_for, query_map_status, zenoh_peer
 
 pytestmark = pytest.mark.timeout(240)
 

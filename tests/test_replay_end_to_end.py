@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import protocol
 from pinnet.datasets import KittiWriter, read_kitti_poses
 from pinnet.evaluation.trajectory import joint_absolute_trajectory_error
 
@@ -110,8 +111,6 @@ def _doctor_log(src: Path, dst: Path, gt: dict, fraction: float, seed: int) -> i
     msgs = list(LogReader(src))
     ops = [(i, read_json(m)) for i, m in enumerate(msgs) if m.topic == JOURNAL_TOPIC]
     frames = {}                                   # (robot, seq) -> frame index, from the logged keyframes
-    import protocol
-
     for m in msgs:
         if m.topic.endswith("/keyframe"):
             kf = protocol.decode(m.data, expected_kind="Keyframe")

@@ -25,6 +25,8 @@ from dataclasses import replace
 
 import numpy as np
 
+from pinnet.training.splits import parse_seeds
+
 from .gicp import MIN_STRUCTURE_POINTS, prepare_cloud
 from .information import InformationCalibration
 from .pipeline import RegistrationConfig, coarse_align, refine
@@ -216,14 +218,6 @@ def choose_thresholds(R: dict[str, np.ndarray], cal: InformationCalibration, min
     return v, rates(R, cal, v, radius_index)
 
 
-def _seeds(text: str) -> list[int]:
-    out = []
-    for part in text.split(","):
-        a, _, b = part.partition("-")
-        out += list(range(int(a), int(b or a) + 1))
-    return out
-
-
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="python -m pinnet.registration.tuning", description=__doc__.split("\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -240,7 +234,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.cmd == "collect":
         from pinnet.describers.fpfh import FPFHDescriber
 
-        seeds = [s for s in _seeds(args.seeds) if args.from_seed is None or s >= args.from_seed]
+        seeds = [s for s in parse_seeds(args.seeds) if args.from_seed is None or s >= args.from_seed]
         if any(not 100 <= s <= 199 for s in seeds):
             raise SystemExit("tuning uses validation worlds only (seeds 100-199)")
         recs = []

@@ -15,3 +15,15 @@ def split_of(world_seed: int) -> str:
         if world_seed in seeds:
             return name
     return "other"
+
+
+def parse_seeds(text: str) -> list[int]:
+    """World seeds from a command-line list of numbers and inclusive ranges: "200-203,250"."""
+    out: list[int] = []
+    for part in text.split(","):
+        a, _, b = part.strip().partition("-")
+        try:
+            out += list(range(int(a), int(b or a) + 1))
+        except ValueError:
+            raise ValueError(f"seeds {text!r}: expected numbers and ranges such as 200-203,250") from None
+    return out
