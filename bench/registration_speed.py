@@ -11,10 +11,17 @@ with the open3d FPFH + RANSAC + ICP peer baseline on simulated 64-beam loop pair
 2. The real small_gicp pair, source rotated by a random yaw (0-360 deg) and shifted up to
    5 m, ``--trials`` times: success = TE <= 0.10 m and RE <= 1 deg against the reference;
    target >= 95 %.
-3. Simulated HDL-64 loop pairs within 5 m from validation worlds (``--seeds``, in 100-199),
-   ``--pairs`` per world: recall (RE < 5 deg and TE < 2 m), mean TE / RE over the
-   successful pairs (the paper's Table II convention), and time per pair including the
-   description of both scans, for this pipeline, its variants and the peer baseline.
+3. Simulated loop pairs (``--sensor``, default HDL-64; sensors within ``--radius``, default
+   5 m; ``--random-yaw`` turns each source scan by a random yaw) from ``--compare-seeds``
+   (default ``--seeds``), ``--pairs`` per world: recall (RE < 5 deg and TE < 2 m), mean
+   TE / RE over the successful pairs (the paper's Table II convention), the same before
+   GICP / ICP, and time per pair including the description of both scans, for this
+   pipeline, its variants and the peer baseline. The acceptance figures (issue: loop-closure
+   engine) are on held-out worlds::
+
+       bench/registration_speed.py --only-compare --compare-seeds 240-244 --pairs 40
+       bench/registration_speed.py --only-compare --compare-seeds 240-244 --pairs 40 \
+           --sensor vlp16 --radius 20 --random-yaw
 4. Verification rates on the same worlds' loop pairs and on wrong candidates (random pairs
    > 30 m apart, and the most similar scan > 30 m away by d(P, Q)).
 
@@ -49,6 +56,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable without
 from pinnet.datasets import load_scan  # noqa: E402
 from pinnet.describers import FPFHDescriber, fpfh_ransac_icp  # noqa: E402
 from pinnet.evaluation import registration_errors  # noqa: E402
+from pinnet.progress import progress_bar  # noqa: E402
 from pinnet.training.splits import parse_seeds  # noqa: E402
 from pinnet.registration import (  # noqa: E402
     RegistrationConfig,
@@ -65,10 +73,25 @@ from pinnet.registration import (  # noqa: E402
     se3_exp,
     verify,
 )
-from pinnet.registration.simulated import simulated_pairs  # noqa: E402
+from pinnet.registration.simulated import ScanPair, simulated_pairs  # noqa: E402
 from pinnet.registration.tuning import STYLES, collect_world, rates, stack_records  # noqa: E402
 
 PAIR_DIR = Path(__file__).resolve().parents[1] / "tests" / "data" / "small_gicp_pair"
+
+
+def progress(items: list, desc: str, unit: str):
+    bar = progress_bar(len(items), desc, unit)
+    for x in items:
+        yield x
+        bar.update()
+    bar.close()
+
+
+def spun(pair: ScanPair, rng: np.random.Generator) -> ScanPair:
+    """The pair with its source scan turned by a random yaw (0-360 deg) about the sensor, so
+    the relative rotations span up to 180 deg whatever the drive's headings were."""
+    R = se3_exp(np.r_[0.0, 0.0, rng.uniform(0.0, 2.0 * np.pi), 0.0, 0.0, 0.0])
+    return replace(pair, source=moved(pair.source, R), T_gt=pair.T_gt @ np.linalg.inv(R))
 
 
 def median_ms(fn, reps: int) -> float:
@@ -110,7 +133,7 @@ def time_steps(src_desc, tgt_desc, src_cloud, tgt_cloud, cfg: RegistrationConfig
     }
 
 
-def section_speed(real, sim_pairs, describer, cfg, reps: int) -> None:
+def section_speed(real, sim_pairs, describer, cfg, reps: int, sensor: str) -> None:
     print("\n## 1. Time per verification (precomputed descriptions and clouds), ms, median\n")
     rows = []
     src, tgt, _ = real
@@ -122,7 +145,7 @@ def section_speed(real, sim_pairs, describer, cfg, reps: int) -> None:
         sims.append(time_steps(describer.describe(p.source), describer.describe(p.target),
                                prepare_cloud(p.source, cfg.gicp.voxel), prepare_cloud(p.target, cfg.gicp.voxel),
                                cfg, reps))
-    rows.append((f"sim HDL-64 loop pairs ({len(sims)})", {k: statistics.median(s[k] for s in sims) for k in sims[0]}))
+    rows.append((f"sim {sensor} loop pairs ({len(sims)})", {k: statistics.median(s[k] for s in sims) for k in sims[0]}))
     p = sim_pairs[0]
     per_scan = {
         "FPFH describe": median_ms(lambda: describer.describe(p.source), max(2, reps // 3)),
@@ -134,7 +157,7 @@ def section_speed(real, sim_pairs, describer, cfg, reps: int) -> None:
     for name, r in rows:
         print(f"| {name} | {r['source points']:.0f} | " + " | ".join(f"{r[k]:.1f}" for k in keys)
               + f" | **{r['robust SVD'] + r['GICP']:.1f}** |")
-    print(f"\nOnce per scan (HDL-64 sim): FPFH describe {per_scan['FPFH describe']:.0f} ms, "
+    print(f"\nOnce per scan ({sensor} sim): FPFH describe {per_scan['FPFH describe']:.0f} ms, "
           f"prepare_cloud {per_scan['prepare_cloud']:.0f} ms. GICP threads: {cfg.gicp.num_threads}.")
 
 
@@ -162,50 +185,54 @@ def section_real_trials(real, describer, cfg, trials: int) -> None:
           f"| {re.max():.3f} | {np.mean(acc):.0%} | {1e3 * np.median(ts):.0f} ms |")
 
 
-def section_compare(sim_pairs, describer, cfg) -> None:
+def section_compare(sim_pairs, describer, cfg, title: str, pinnet=None) -> None:  # noqa: ANN001
     methods = {
-        "FPFH + mutual + clique + GICP (default)": cfg,
-        "FPFH + mutual + RANSAC + GICP": replace(cfg, robust=RobustConfig(method="ransac")),
-        "FPFH + top-s + SVD + GICP (paper's plain pipeline)": RegistrationConfig.paper(),
+        "FPFH + mutual + clique + GICP (default)": (describer, cfg),
+        "FPFH + mutual + RANSAC + GICP": (describer, replace(cfg, robust=RobustConfig(method="ransac"))),
+        "FPFH + top-s + SVD + GICP (paper's plain pipeline)": (describer, RegistrationConfig.paper()),
     }
+    if pinnet is not None:
+        methods["PinNet + mutual + clique + GICP (default)"] = (pinnet, cfg)
+        methods["PinNet + top-s + SVD + GICP (paper's plain pipeline)"] = (pinnet, RegistrationConfig.paper())
     gts = np.array([p.T_gt for p in sim_pairs])
-    print(f"\n## 3. Simulated HDL-64 loop pairs within 5 m ({len(sim_pairs)} pairs, validation worlds)\n")
-    print("| method | recall (RE < 5 deg, TE < 2 m) | mean TE [m] | mean RE [deg] | time per pair [ms] "
-          "| of which registration [ms] |")
-    print("|---|---|---|---|---|---|")
+    print(f"\n## 3. Simulated loop pairs: {title}\n")
+    print("| method | recall (RE < 5 deg, TE < 2 m) | mean TE [m] | mean RE [deg] | without GICP / ICP: recall "
+          "| mean TE [m] | mean RE [deg] | time per pair [ms] | of which registration [ms] |")
+    print("|---|---|---|---|---|---|---|---|---|")
 
-    def row(name, Ts, total, reg):
+    def scores(Ts) -> str:
         re, te = registration_errors(np.array(Ts), gts)
         ok = (re < 5.0) & (te < 2.0)
         mte = te[ok].mean() if ok.any() else float("nan")
         mre = re[ok].mean() if ok.any() else float("nan")
-        reg_ms = f"{1e3 * np.median(reg):.0f}" if reg else "-"
-        print(f"| {name} | {ok.mean():.1%} | {mte:.3f} | {mre:.3f} | {1e3 * np.median(total):.0f} | {reg_ms} |",
-              flush=True)
+        return f"{ok.mean():.1%} ({ok.sum()}/{len(ok)}) | {mte:.3f} | {mre:.3f}"
 
-    for name, c in methods.items():
-        Ts, total, reg = [], [], []
-        for p in sim_pairs:
+    def row(name, Ts, coarse, total, reg):
+        reg_ms = f"{1e3 * np.median(reg):.0f}" if reg else "-"
+        print(f"| {name} | {scores(Ts)} | {scores(coarse)} | {1e3 * np.median(total):.0f} | {reg_ms} |", flush=True)
+
+    for name, (d, c) in methods.items():
+        Ts, coarse, total, reg = [], [], [], []
+        for p in progress(sim_pairs, desc=name[:30], unit="pair"):
             t0 = time.perf_counter()
-            a, b = describer.describe(p.source), describer.describe(p.target)
+            a, b = d.describe(p.source), d.describe(p.target)
             ca, cb = prepare_cloud(p.source, c.gicp.voxel), prepare_cloud(p.target, c.gicp.voxel)
             t1 = time.perf_counter()
-            Ts.append(register(a, b, ca, cb, c).T)
+            r = register(a, b, ca, cb, c)
             t2 = time.perf_counter()
+            Ts.append(r.T)
+            coarse.append(r.T_coarse)
             total.append(t2 - t0)
             reg.append(t2 - t1)
-        row(name, Ts, total, reg)
+        row(name, Ts, coarse, total, reg)
     Ts, total, coarse = [], [], []
-    for p in sim_pairs:
+    for p in progress(sim_pairs, desc="open3d peer", unit="pair"):
         t0 = time.perf_counter()
         r = fpfh_ransac_icp(p.source, p.target)
         total.append(time.perf_counter() - t0)
         Ts.append(r.T)
         coarse.append(r.T_ransac)
-    row("open3d FPFH + RANSAC + ICP (peer baseline)", Ts, total, [])
-    re, te = registration_errors(np.array(coarse), gts)
-    print(f"\n(before ICP, the baseline's RANSAC alone: recall {np.mean((re < 5) & (te < 2)):.1%}, "
-          f"median TE {np.median(te):.3f} m, median RE {np.median(re):.3f} deg)")
+    row("open3d FPFH + RANSAC + ICP (peer baseline)", Ts, coarse, total, [])
 
 
 def section_verification(seeds: list[int], describer, cfg, pairs_per_world: int) -> None:
@@ -239,23 +266,47 @@ def main() -> None:
                     help="numpy BLAS threads (0: library default); pass as --blas-threads=N")
     ap.add_argument("--eval-seeds", default="", help="also report verification on held-out worlds (200-299); "
                     "evaluation only, never tuned on")
+    ap.add_argument("--sensor", default="hdl64", help="sensor of the section-3 loop pairs (hdl64, vlp16, ...)")
+    ap.add_argument("--radius", type=float, default=5.0, help="section-3 loop pairs: sensors at most this far "
+                    "apart [m]")
+    ap.add_argument("--random-yaw", action="store_true", help="section 3: turn each source scan by a random "
+                    "yaw (0-360 deg), so pairs span up to 180 deg")
+    ap.add_argument("--compare-seeds", default="", help="worlds of the section-3 pairs (default: --seeds); "
+                    "held-out ones (200-299) for the acceptance figures")
+    ap.add_argument("--only-compare", action="store_true", help="run section 3 alone")
+    ap.add_argument("--pinnet", default=None, metavar="WEIGHTS", help="section 3: also PinNet with these "
+                    "weights ('default': PinNet.load()'s) behind the same engine")
     args = ap.parse_args()
     seeds = parse_seeds(args.seeds)
+    compare_seeds = parse_seeds(args.compare_seeds) if args.compare_seeds else seeds
     describer = FPFHDescriber()
     cfg = RegistrationConfig()
     t_start = time.perf_counter()
     real = (load_scan(PAIR_DIR / "source.ply"), load_scan(PAIR_DIR / "target.ply"),
             np.loadtxt(PAIR_DIR / "T_target_source.txt"))
     sim = []
-    for s in seeds:
-        sim += [p for p in simulated_pairs(s, sensor="hdl64", style=STYLES[s % 3], true_pairs=args.pairs,
-                                           false_pairs=0) if p.is_loop]
-    print(f"# Registration benchmark ({len(sim)} simulated loop pairs from worlds {args.seeds}; "
+    for s in compare_seeds:
+        sim += [p for p in simulated_pairs(s, sensor=args.sensor, style=STYLES[s % 3], true_pairs=args.pairs,
+                                           false_pairs=0, loop_radius=args.radius) if p.is_loop]
+    if args.random_yaw:
+        rng = np.random.default_rng(7)
+        sim = [spun(p, rng) for p in sim]
+    title = (f"{args.sensor}, sensors <= {args.radius:g} m apart"
+             + (", source turned by a random yaw" if args.random_yaw else "")
+             + f" ({len(sim)} pairs, worlds {_span(compare_seeds)}, "
+             + f"distance median {np.median([p.distance for p in sim]):.1f} m, max {max(p.distance for p in sim):.1f} m)")
+    print(f"# Registration benchmark ({len(sim)} simulated loop pairs from worlds {_span(compare_seeds)}; "
           f"real pair {PAIR_DIR.name})")
-    section_speed(real, sim, describer, cfg, args.reps)
-    section_real_trials(real, describer, cfg, args.trials)
-    section_compare(sim, describer, cfg)
-    if not args.skip_verification:
+    if not args.only_compare:
+        section_speed(real, sim, describer, cfg, args.reps, args.sensor)
+        section_real_trials(real, describer, cfg, args.trials)
+    pinnet = None
+    if args.pinnet:
+        from pinnet.batch.describers import make_describer
+
+        pinnet = make_describer("pinnet", None if args.pinnet == "default" else args.pinnet, 2)
+    section_compare(sim, describer, cfg, title, pinnet)
+    if not (args.skip_verification or args.only_compare):
         section_verification(seeds, describer, cfg, args.pairs)
         if args.eval_seeds:
             section_verification(parse_seeds(args.eval_seeds), describer, cfg, args.pairs)
