@@ -123,9 +123,12 @@ class LoopConfig:
 
     @classmethod
     def for_describer(cls, describer: str, dim: int | None = None, **overrides: object) -> "LoopConfig":
-        """The configuration for ``"fpfh"`` (33-d) or ``"pinnet"`` (``dim``, default 256)."""
+        """The configuration for ``"fpfh"`` (33-d) or ``"pinnet"`` (``dim``, default 256), with
+        the verification thresholds tuned for that describer unless ``overrides`` give some."""
         if describer not in DESCRIBER_DIMS:
             raise ValueError(f"unknown describer {describer!r}; choose one of {sorted(DESCRIBER_DIMS)}")
+        verification = overrides.setdefault("verification", VerificationConfig.for_describer(describer))
+        overrides.setdefault("min_candidate_inliers", verification.min_correspondence_inliers)  # type: ignore[attr-defined]
         return cls(dim=int(dim or DESCRIBER_DIMS[describer]), **overrides)  # type: ignore[arg-type]
 
 

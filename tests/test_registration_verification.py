@@ -81,3 +81,23 @@ def test_thresholds_are_typed_and_documented():
     cfg = VerificationConfig()
     assert 0.0 < cfg.min_inlier_ratio < 1.0 and cfg.max_gicp_error > 0 and cfg.min_correspondence_inliers >= 3
     assert "validation" in (VerificationConfig.__doc__ or "")
+
+
+def test_each_describer_gets_its_own_tuned_thresholds():
+    from mapserver.loops import LoopConfig
+    from pinnet.batch.engine import EngineConfig, LoopEngine
+    from pinnet.registration.verification import TUNED
+
+    assert VerificationConfig.for_describer("fpfh") == VerificationConfig()
+    assert VerificationConfig.for_describer("a-describer-nobody-tuned") == VerificationConfig()
+    for name, tuned in TUNED.items():
+        assert VerificationConfig.for_describer(name) == tuned
+        loops = LoopConfig.for_describer(name) if name in ("fpfh", "pinnet") else None
+        if loops is not None:
+            assert loops.verification == tuned
+            assert loops.min_candidate_inliers == tuned.min_correspondence_inliers
+        assert LoopEngine(8, 16, EngineConfig(), name).verification == tuned
+    # an explicit configuration wins over the tuned one
+    mine = VerificationConfig(min_inlier_ratio=0.9)
+    assert LoopConfig.for_describer("pinnet", verification=mine).verification == mine
+    assert LoopEngine(8, 16, EngineConfig(verification=mine), "pinnet").verification == mine

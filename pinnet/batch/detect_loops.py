@@ -106,7 +106,7 @@ def _bar(total: int, progress: bool, desc: str):  # noqa: ANN202
 
 def _local(seq, out: Path, local: LocalDescriber, cfg: EngineConfig, progress: bool,  # noqa: ANN001
            t_start: float) -> DetectLoopsSummary:
-    engine = LoopEngine(local.dim, local.max_keypoints, cfg)
+    engine = LoopEngine(local.dim, local.max_keypoints, cfg, local.name)
     timer = StageTimer()
     matched = registered = accepted = 0
     bar = _bar(len(seq), progress, f"detect-loops ({local.name})")

@@ -63,7 +63,7 @@ class EngineConfig:
     k_shortlist: int = 16
     register: bool = True
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
-    verification: VerificationConfig = field(default_factory=VerificationConfig)
+    verification: VerificationConfig | None = None   # None: VerificationConfig.for_describer(describer)
     cloud_cache: int = 16           # prepared clouds kept (LRU) for repeated matches
     query_threads: int | None = 1   # torch / faiss threads inside a query (small kernels)
 
@@ -101,8 +101,10 @@ class Registered:
 class LoopEngine:
     """Database + registration over the frames of one sequence (frame index = key id)."""
 
-    def __init__(self, dim: int, max_keypoints: int, config: EngineConfig = EngineConfig()) -> None:
+    def __init__(self, dim: int, max_keypoints: int, config: EngineConfig = EngineConfig(),
+                 describer: str = "fpfh") -> None:
         self.config = config
+        self.verification = config.verification or VerificationConfig.for_describer(describer)
         self.database = DescriptorDatabase(dim, database_config(max_keypoints, config))
         self._clouds: OrderedDict[int, PreparedCloud] = OrderedDict()
 
@@ -142,4 +144,4 @@ class LoopEngine:
         target = self.database.description(match_frame)
         result = register(query, target, self.cloud(query_frame, load_scan), self.cloud(match_frame, load_scan),
                           self.config.registration)
-        return Registered(result, verify(result, self.config.verification))
+        return Registered(result, verify(result, self.verification))

@@ -51,7 +51,7 @@ class RegisterPairsConfig:
     threads: int | None = None
     gicp: bool = True
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
-    verification: VerificationConfig = field(default_factory=VerificationConfig)
+    verification: VerificationConfig | None = None   # None: VerificationConfig.for_describer(describer)
 
 
 @dataclass
@@ -100,6 +100,7 @@ def register_pairs(sequence: str | PathLike[str], pairs: str | PathLike[str], ou
             frames[index] = (desc, cloud)
         return frames[index]
 
+    verification = config.verification or VerificationConfig.for_describer(local.name)
     accepted = 0
     bar = None
     if progress:
@@ -114,13 +115,13 @@ def register_pairs(sequence: str | PathLike[str], pairs: str | PathLike[str], ou
                 coarse = coarse_align(src, tgt, reg_cfg)
                 if config.gicp:
                     result = refine(coarse, src_cloud, tgt_cloud, reg_cfg)
-                    verdict = verify(result, config.verification)
+                    verdict = verify(result, verification)
                     T, ratio, chi2, ok = result.T, result.inlier_ratio, result.gicp_error, verdict.accepted
                 else:
                     T = coarse.T
                     ratio = inlier_ratio(src_cloud, tgt_cloud, T, reg_cfg.inlier_radius, True,
                                          reg_cfg.gicp.num_threads)
-                    v = config.verification
+                    v = verification
                     chi2 = None
                     ok = bool(ratio >= v.min_inlier_ratio and coarse.fit.ok
                               and coarse.fit.num_inliers >= v.min_correspondence_inliers)

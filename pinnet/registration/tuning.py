@@ -227,20 +227,27 @@ def main(argv: list[str] | None = None) -> None:
     c.add_argument("--out", required=True)
     c.add_argument("--true-pairs", type=int, default=15)
     c.add_argument("--from-seed", type=int, default=None, help="skip seeds below this one (resume)")
+    c.add_argument("--describer", default="fpfh", choices=("fpfh", "pinnet"))
+    c.add_argument("--weights", default=None, help="PinNet checkpoint (default: PinNet.load()'s)")
+    c.add_argument("--threads", type=int, default=None, help="describer threads (default: the library's)")
     f = sub.add_parser("fit")
     f.add_argument("files", nargs="+")
     f.add_argument("--check", nargs="*", default=[], help="other record files to report the fitted rates on")
+    f.add_argument("--default-calibration", action="store_true",
+                   help="choose the thresholds under the shipped covariance calibration, not the refitted one "
+                        "(for another describer behind the same registration)")
     args = ap.parse_args(argv)
     if args.cmd == "collect":
-        from pinnet.describers.fpfh import FPFHDescriber
+        from pinnet.batch.describers import make_describer
 
+        describer = make_describer(args.describer, args.weights, args.threads)
         seeds = [s for s in parse_seeds(args.seeds) if args.from_seed is None or s >= args.from_seed]
         if any(not 100 <= s <= 199 for s in seeds):
             raise SystemExit("tuning uses validation worlds only (seeds 100-199)")
         recs = []
         for s in seeds:
             t = time.perf_counter()
-            recs += collect_world(s, FPFHDescriber(), RegistrationConfig(), sensor=args.sensor,
+            recs += collect_world(s, describer, RegistrationConfig(), sensor=args.sensor,
                                   true_pairs=args.true_pairs)
             print(f"world {s}: {len(recs)} records, {time.perf_counter() - t:.1f} s", flush=True)
             np.savez_compressed(args.out, **stack_records(recs))   # after every world: resumable
@@ -259,6 +266,11 @@ def main(argv: list[str] | None = None) -> None:
         q = diag[name]
         print(f"  {name}: mean {q.mean():.2f} median {np.median(q):.2f} p90 {np.percentile(q, 90):.2f} "
               f"p99 {np.percentile(q, 99):.2f}")
+    if args.default_calibration:
+        from .information import DEFAULT_CALIBRATION
+
+        cal = DEFAULT_CALIBRATION
+        print(f"thresholds under the shipped calibration {cal}")
     v, r = choose_thresholds(R, cal)
     print(f"thresholds: {v}")
     print(f"  rates: {r}")

@@ -60,6 +60,20 @@ class VerificationConfig:
     max_gicp_error: float = 290.0
     min_correspondence_inliers: int = 8
 
+    @classmethod
+    def for_describer(cls, describer: str) -> "VerificationConfig":
+        """The thresholds tuned for a describer's registrations (:data:`TUNED`); the FPFH ones
+        (the class defaults) for a describer that has none."""
+        return TUNED.get(describer, cls())
+
+
+#: Thresholds per describer, each chosen on validation worlds by ``pinnet.registration.tuning``
+#: for that describer's keypoints and correspondences. A describer's registrations differ (PinNet
+#: keeps a few hundred keypoints, FPFH a thousand), so one describer's thresholds do not fit another.
+TUNED: dict[str, VerificationConfig] = {
+    "fpfh": VerificationConfig(),
+}
+
 
 @dataclass(frozen=True)
 class Verdict:
