@@ -193,6 +193,9 @@ def detect_loops(
     weights: Path | None = typer.Option(None, "--weights", help=_WEIGHTS_HELP),
     no_register: bool = typer.Option(False, "--no-register", help="Retrieval only: no registration, T null."),
     shortlist: int = typer.Option(16, "--shortlist", min=1, help="Candidates re-ranked by d(P, Q) per query."),
+    register_top: int = typer.Option(1, "--register-top", min=1,
+                                     help="Register the N best candidates; the match is the verified one with "
+                                          "the shortest translation (1: the best by d(P, Q))."),
     threads: int = typer.Option(2, "--threads", min=1, help="Threads for the describer."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
@@ -208,7 +211,8 @@ def detect_loops(
     try:
         cfg = DetectLoopsConfig(describer=describer, weights=None if weights is None else str(weights),
                                 threads=threads,
-                                engine=EngineConfig(exclude=exclude, k_shortlist=shortlist, register=not no_register))
+                                engine=EngineConfig(exclude=exclude, k_shortlist=shortlist, register=not no_register,
+                                                    register_top=register_top))
         summary = run(seq, out, cfg, progress=not quiet)
     except (DescriberUnavailable, DatasetError, ValueError) as exc:
         raise _batch_failure(exc) from None

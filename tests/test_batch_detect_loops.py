@@ -122,3 +122,35 @@ def test_missing_weights_fail_clearly_before_writing(revisit_sequence, tmp_path)
     assert res.exit_code == 2
     assert "--describer fpfh" in res.output and "missing.pt" in res.output
     assert not out.exists() and not (tmp_path / "loops.jsonl.partial").exists()
+
+
+@pytest.mark.timeout(240)
+def test_register_top_takes_the_nearest_verified_candidate(revisit_sequence, fpfh_loops, tmp_path):
+    """With --register-top 3 the match is the verified candidate with the shortest registered
+    translation, so it is never farther than the top-1 match when that one verified too, and
+    every accepted match still has a correct T."""
+    top1, _ = fpfh_loops
+    out = tmp_path / "top3.jsonl"
+    res = CliRunner().invoke(app, ["detect-loops", str(revisit_sequence.seq), "--out", str(out), "--describer",
+                                   "fpfh", "--exclude", str(EXCLUDE), "--quiet", "--threads", "1",
+                                   "--register-top", "3"])
+    assert res.exit_code == 0, res.output
+
+    def lines(path):
+        return {d["query"]: d for d in map(json.loads, path.read_text().splitlines())}
+
+    def shift(d):
+        return float(np.linalg.norm(np.reshape(d["T"], (4, 4))[:3, 3]))
+
+    one, three = lines(top1), lines(out)
+    P = revisit_sequence.poses
+    compared = 0
+    for q, d1 in one.items():
+        d3 = three[q]
+        if d1["accepted"]:
+            assert d3["accepted"] and shift(d3) <= shift(d1) + 1e-9, q
+            compared += 1
+        if d3["accepted"]:   # whichever candidate it took, its pose is right
+            re, te = registration_errors(np.reshape(d3["T"], (4, 4)), np.linalg.inv(P[d3["match"]]) @ P[q])
+            assert re[0] < 2.0 and te[0] < 0.5, (q, d3["match"], re, te)
+    assert compared >= len(revisit_sequence.planted)

@@ -9,7 +9,9 @@ write one JSON line per query frame (DESIGN.md "Contracts"):
   ``scancontext``; lower = more similar. null when there is no match (no earlier frame yet,
   or a frame without keypoints).
 * ``T``: match-from-query from the engine's registration of the best candidate
-  (:mod:`pinnet.batch.engine`), whether verification accepts it or not; null with
+  (:mod:`pinnet.batch.engine`), whether verification accepts it or not. With
+  ``EngineConfig.register_top`` = N > 1 the N best candidates by d(P, Q) are registered and
+  the match is the verified one with the shortest translation (else the first); null with
   ``register=False`` and always for ``scancontext`` (it estimates a yaw, not a pose).
 * ``accepted``: the engine's verification verdict on that registration (an extra field the
   contract's readers ignore); null when not registered. The place-recognition metrics use
@@ -122,15 +124,18 @@ def _local(seq, out: Path, local: LocalDescriber, cfg: EngineConfig, progress: b
                     _skip(writer, i, f"cannot describe: {exc}", bar)
                     continue
                 with timer("query"):
-                    cand = engine.best_match(i, desc)
+                    cands = engine.best_matches(i, desc, cfg.register_top if cfg.register else 1)
+                cand = cands[0] if cands else None
                 T = verdict = None
                 error = None
-                if cand is not None and cfg.register:
+                if cands and cfg.register:
                     try:
                         with timer("register"):
-                            reg = engine.register(i, desc, cand.frame_index, lambda k: scan if k == i else seq[k])
-                        T, verdict = reg.T, reg.verdict.accepted
-                        registered += 1
+                            regs = [engine.register(i, desc, c.frame_index, lambda k: scan if k == i else seq[k])
+                                    for c in cands]
+                        pick = _nearest_verified(regs)
+                        cand, T, verdict = cands[pick], regs[pick].T, regs[pick].verdict.accepted
+                        registered += len(regs)
                         accepted += int(verdict)
                     except ValueError as exc:    # e.g. the match's scan became unreadable
                         error = f"cannot register: {exc}"
@@ -149,6 +154,12 @@ def _local(seq, out: Path, local: LocalDescriber, cfg: EngineConfig, progress: b
             bar.close()
     return _summary(out, local.name, len(seq), matched, registered, accepted, timer, t_start,
                     ("describe", "query", "register"))
+
+
+def _nearest_verified(regs: list) -> int:  # noqa: ANN001 - list[Registered]
+    """Index of the verified registration with the shortest translation; 0 when none verifies."""
+    ok = [k for k, r in enumerate(regs) if r.verdict.accepted]
+    return min(ok, key=lambda k: float(np.linalg.norm(regs[k].T[:3, 3]))) if ok else 0
 
 
 def _skip(writer: JsonLinesWriter, frame: int, why: str, bar) -> None:  # noqa: ANN001

@@ -62,14 +62,18 @@ class EngineConfig:
     # database's own default.
     k_shortlist: int = 16
     register: bool = True
+    # Candidates registered per query (best by d(P, Q) first); the match is the verified one
+    # whose registered translation is shortest -- the nearest view of the place, so the
+    # most overlap -- or, when none verifies, the first. 1: the paper's top-1 only.
+    register_top: int = 1
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
     verification: VerificationConfig | None = None   # None: VerificationConfig.for_describer(describer)
     cloud_cache: int = 16           # prepared clouds kept (LRU) for repeated matches
     query_threads: int | None = 1   # torch / faiss threads inside a query (small kernels)
 
     def __post_init__(self) -> None:
-        if self.exclude < 0 or self.k_shortlist < 1 or self.cloud_cache < 1:
-            raise ValueError("exclude must be >= 0, k_shortlist and cloud_cache >= 1")
+        if self.exclude < 0 or self.k_shortlist < 1 or self.cloud_cache < 1 or self.register_top < 1:
+            raise ValueError("exclude must be >= 0, k_shortlist, register_top and cloud_cache >= 1")
 
 
 def database_config(max_keypoints: int, config: EngineConfig = EngineConfig()) -> DatabaseConfig:
@@ -120,11 +124,15 @@ class LoopEngine:
 
     def best_match(self, frame: int, description: Description) -> Candidate | None:
         """The stored frame j < frame - exclude nearest by d(P, Q), or None."""
-        if len(description) == 0:
-            return None
-        found = self.database.query(description, robot=ROBOT, frame_index=frame, top=1,
-                                    exclude=self.config.exclude)
+        found = self.best_matches(frame, description, 1)
         return found[0] if found else None
+
+    def best_matches(self, frame: int, description: Description, top: int) -> list[Candidate]:
+        """Up to ``top`` stored frames j < frame - exclude, nearest by d(P, Q) first."""
+        if len(description) == 0:
+            return []
+        return self.database.query(description, robot=ROBOT, frame_index=frame, top=top,
+                                   exclude=self.config.exclude)
 
     def cloud(self, frame: int, load_scan: Callable[[int], np.ndarray]) -> PreparedCloud:
         """The prepared dense cloud of a frame, from the LRU cache or built from its scan."""
