@@ -8,7 +8,9 @@ The real 32-beam pair in tests/data/small_gicp_pair (a sensor never trained on):
 is rotated by a random yaw (0-360 deg) and shifted by up to 5 m in the plane, both scans are
 described, the top-256 descriptor correspondences (eq. 3's s smallest distances) go into a
 plain SVD -- no outlier rejection, no GICP -- and the pose is compared with the reference.
-The acceptance asks for 0.5 m / 3 deg; this prints every trial and the fraction within it.
+Beside it, the engine's coarse step (mutual matches + consistency clique + SVD, still before
+any GICP). The acceptance asks for 0.5 m / 3 deg; this prints every trial and the fraction
+within it.
 """
 
 from __future__ import annotations
@@ -25,6 +27,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from pinnet.datasets import load_scan  # noqa: E402
+from pinnet.evaluation import registration_errors  # noqa: E402
+from pinnet.registration import RegistrationConfig, coarse_align  # noqa: E402
+from pinnet.registration.kabsch import kabsch  # noqa: E402
 from pinnet.registration.matching import match_descriptors  # noqa: E402
 
 
@@ -41,17 +46,6 @@ def load_net(a: argparse.Namespace):
     net = PinNet.from_config(a.preset)
     net.load_state_dict(state["model"])
     return net.eval(), f"training step {state['step']}"
-
-
-def svd(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
-    """Least-squares rigid T with Q ~ T P (Kabsch, reflection-safe)."""
-    pc, qc = P.mean(0), Q.mean(0)
-    U, _, Vt = np.linalg.svd((P - pc).T @ (Q - qc))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    T = np.eye(4)
-    T[:3, :3] = Vt.T @ D @ U.T
-    T[:3, 3] = qc - T[:3, :3] @ pc
-    return T
 
 
 def main() -> None:
@@ -74,7 +68,8 @@ def main() -> None:
     with torch.no_grad():
         b = net.describe(tgt)
     rng = np.random.default_rng(a.seed)
-    ok, errors = 0, []
+    ways = {"top-256 + plain SVD": 0, "mutual + clique + SVD (the engine's coarse step)": 0}
+    errors: dict[str, list] = {k: [] for k in ways}
     for trial in range(a.trials):
         yaw = rng.uniform(0, 2 * np.pi)
         G = np.eye(4)
@@ -83,16 +78,19 @@ def main() -> None:
         with torch.no_grad():
             d = net.describe(src @ G[:3, :3].T + G[:3, 3])
         m = match_descriptors(d.descriptors, b.descriptors, 256, "topk")
-        T = svd(d.keypoints[m.source_idx].astype(np.float64), b.keypoints[m.target_idx].astype(np.float64))
-        E = np.linalg.inv(T_ref @ np.linalg.inv(G)) @ T
-        te = float(np.linalg.norm(E[:3, 3]))
-        re = float(np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1))))
-        ok += te <= 0.5 and re <= 3.0
-        errors.append((te, re))
-        print(f"trial {trial}: TE {te:.2f} m, RE {re:.1f} deg ({len(d)} / {len(b)} keypoints)")
-    te_med, re_med = np.median(np.array(errors), axis=0)
-    print(f"{what}: {ok} / {a.trials} within 0.5 m / 3 deg; median TE {te_med:.2f} m, RE {re_med:.1f} deg")
-
+        poses = {"top-256 + plain SVD": kabsch(d.keypoints[m.source_idx].astype(np.float64),
+                                               b.keypoints[m.target_idx].astype(np.float64)),
+                 "mutual + clique + SVD (the engine's coarse step)": coarse_align(d, b, RegistrationConfig()).T}
+        line = []
+        for name, T in poses.items():
+            re, te = registration_errors(T, T_ref @ np.linalg.inv(G))
+            ways[name] += bool(te[0] <= 0.5 and re[0] <= 3.0)
+            errors[name].append((te[0], re[0]))
+            line.append(f"{name.split(' ')[0]} TE {te[0]:.2f} m RE {re[0]:.1f} deg")
+        print(f"trial {trial}: " + "; ".join(line) + f" ({len(d)} / {len(b)} keypoints)")
+    for name, ok in ways.items():
+        te_med, re_med = np.median(np.array(errors[name]), axis=0)
+        print(f"{what}, {name}: {ok} / {a.trials} within 0.5 m / 3 deg; median TE {te_med:.2f} m, RE {re_med:.1f} deg")
 
 if __name__ == "__main__":
     main()
