@@ -67,7 +67,9 @@ def run(
                                                          "password comes from $PINNET_ZENOH_PASSWORD."),
     odometry: Path | None = typer.Option(None, "--odometry", help="KITTI pose file (camera frame, one line per "
                                                                   "frame of the source) instead of KISS-ICP."),
-    describer: str = typer.Option("pinnet", "--describer", help="pinnet (needs trained weights) or fpfh."),
+    describer: str = typer.Option("fpfh", "--describer", help="fpfh (the default, as pinnet-mapserver's) or "
+                                                              "pinnet (the packaged weights; start the map "
+                                                              "server with --describer pinnet too)."),
     weights: Path | None = typer.Option(None, "--weights", help="PinNet checkpoint (default: $PINNET_WEIGHTS or "
                                                                 "the packaged one)."),
     max_keypoints: int | None = typer.Option(None, "--max-keypoints", min=1,

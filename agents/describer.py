@@ -30,7 +30,9 @@ class DescriberError(ValueError):
 
 @dataclass(frozen=True)
 class DescriberConfig:
-    name: str = "pinnet"
+    # FPFH like the map server's default: the fleet's loop closing and verification were
+    # measured with it; PinNet is one flag on both sides (--describer pinnet).
+    name: str = "fpfh"
     max_keypoints: int | None = None     # None: DEFAULT_MAX_KEYPOINTS[name]
     descriptor_dtype: str = "float16"    # or "float32"
     weights: Path | None = None          # pinnet only; None: PINNET_WEIGHTS or the packaged file
