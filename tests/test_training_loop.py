@@ -44,6 +44,8 @@ def test_training_writes_weights_that_load_for_inference(pairs_file, tmp_path):
     summary = train(_cfg(pairs_file, tmp_path / "run", 1), progress=False)
     model = PinNet.load(summary["weights"])
     assert model.cfg.descriptor_dim == 32
+    png = tmp_path / "run" / "train_curves.png"     # the curves a person looks at
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_the_best_validated_weights_are_kept_apart_and_survive_a_resume(pairs_file, tmp_path):

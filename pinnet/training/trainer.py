@@ -3,7 +3,8 @@
 One pair per step (two forward passes, the paper's three losses), the paper's augmentation,
 Adam with step decay, a time-based checkpoint (a session can end at any moment) and
 `--resume` that continues exactly where the checkpoint left off. Progress goes to a bar and
-to `train_log.csv` (one row per logged step) and `train_summary.json`.
+to `train_log.csv` (one row per logged step), `train_curves.png` (redrawn at every
+checkpoint) and `train_summary.json`.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import csv
 import json
 import signal
+import sys
 import threading
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -105,6 +107,16 @@ def _validate(model, loss_fn, val: PairSet, cfg: TrainConfig) -> tuple[float, fl
     return float(np.mean(losses)), float(np.mean(inl))
 
 
+def _plot(log_path: Path, png: Path) -> None:
+    """Redraw the training curves; a plotting problem never stops a run."""
+    from .plot import plot_training_log
+
+    try:
+        plot_training_log(log_path, png, title=str(log_path.parent.name))
+    except (OSError, ValueError, KeyError) as exc:
+        print(f"warning: cannot draw {png}: {exc}", file=sys.stderr)
+
+
 def _interrupt(signum, frame):  # noqa: ARG001
     raise KeyboardInterrupt(f"signal {signum}")
 
@@ -168,6 +180,8 @@ def _train(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
     def checkpoint() -> None:
         save_checkpoint(ckpt_path, model=model, optimizer=opt, scheduler=sched, step=step, rng=rng,
                         extra={"elapsed_s": elapsed(), "config": asdict(cfg)})
+        log_file.flush()
+        _plot(log_path, out / "train_curves.png")
 
     try:
         while step < cfg.steps:
@@ -213,8 +227,8 @@ def _train(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
     finally:
         if bar is not None:
             bar.close()
-        log_file.close()
         checkpoint()  # also on Ctrl-C: nothing trained is lost
+        log_file.close()
     model.save(out / "pinnet.pt")
     summary = {"steps": step, "wall_s": round(elapsed(), 1), "final": last_row,
                "weights": str(out / "pinnet.pt"), "pairs": len(train_set),
