@@ -92,5 +92,6 @@ def main() -> None:
         te_med, re_med = np.median(np.array(errors[name]), axis=0)
         print(f"{what}, {name}: {ok} / {a.trials} within 0.5 m / 3 deg; median TE {te_med:.2f} m, RE {re_med:.1f} deg")
 
+
 if __name__ == "__main__":
     main()

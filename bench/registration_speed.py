@@ -269,8 +269,8 @@ def main() -> None:
     ap.add_argument("--sensor", default="hdl64", help="sensor of the section-3 loop pairs (hdl64, vlp16, ...)")
     ap.add_argument("--radius", type=float, default=5.0, help="section-3 loop pairs: sensors at most this far "
                     "apart [m]")
-    ap.add_argument("--random-yaw", action="store_true", help="section 3: turn each source scan by a random "
-                    "yaw (0-360 deg), so pairs span up to 180 deg")
+    ap.add_argument("--random-yaw", action="store_true", help="turn each simulated source scan (sections 1 "
+                    "and 3) by a random yaw (0-360 deg), so pairs span up to 180 deg")
     ap.add_argument("--compare-seeds", default="", help="worlds of the section-3 pairs (default: --seeds); "
                     "held-out ones (200-299) for the acceptance figures")
     ap.add_argument("--only-compare", action="store_true", help="run section 3 alone")
@@ -288,6 +288,8 @@ def main() -> None:
     for s in compare_seeds:
         sim += [p for p in simulated_pairs(s, sensor=args.sensor, style=STYLES[s % 3], true_pairs=args.pairs,
                                            false_pairs=0, loop_radius=args.radius) if p.is_loop]
+    if not sim:
+        raise SystemExit(f"worlds {_span(compare_seeds)} gave no {args.sensor} pairs within {args.radius:g} m")
     if args.random_yaw:
         rng = np.random.default_rng(7)
         sim = [spun(p, rng) for p in sim]

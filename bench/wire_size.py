@@ -151,9 +151,10 @@ def main() -> None:
         raise SystemExit(f"--fit-seeds must be training worlds ({min(TRAIN_SEEDS)}-{max(TRAIN_SEEDS)})")
     t_start = time.perf_counter()
     describer = make_describer("pinnet", args.weights, args.threads)
-    weights_path = Path(args.weights) if args.weights else None
-    tag = hashlib.sha1(weights_path.read_bytes()).hexdigest()[:10] if weights_path else "default"
-    cache = args.work / f"descriptions-{tag}"
+    from pinnet.model import DEFAULT_WEIGHTS
+
+    weights_path = Path(args.weights or os.environ.get("PINNET_WEIGHTS") or DEFAULT_WEIGHTS)
+    cache = args.work / f"descriptions-{hashlib.sha1(weights_path.read_bytes()).hexdigest()[:10]}"
 
     fit = cached_descriptions(cache / f"fit-{args.fit_seeds}-{args.fit_frames}-{args.fit_every}.npz",
                               lambda: describe_all(describer, training_scans(fit_seeds, args.fit_frames,
@@ -164,7 +165,7 @@ def main() -> None:
     for spec in pick_sequences(args.sequences, args.frames, 100):
         seq = simulated(args.work, spec)
         scans = open_scans(seq)
-        name = f"seed{spec['seed']}-{spec['sensor']}"
+        name = f"seed{spec['seed']}-{spec['style']}-{spec['sensor']}-{spec['frames']}"
         descs = cached_descriptions(cache / f"{name}.npz", lambda: describe_all(describer, scans, name))
         counts = np.array([len(d) for d in descs])
         res_dir = args.work / f"wire-{name}"

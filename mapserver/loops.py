@@ -127,7 +127,8 @@ class LoopConfig:
         the verification thresholds tuned for that describer unless ``overrides`` give some."""
         if describer not in DESCRIBER_DIMS:
             raise ValueError(f"unknown describer {describer!r}; choose one of {sorted(DESCRIBER_DIMS)}")
-        verification = overrides.setdefault("verification", VerificationConfig.for_describer(describer))
+        verification = overrides.get("verification") or VerificationConfig.for_describer(describer)
+        overrides["verification"] = verification
         overrides.setdefault("min_candidate_inliers", verification.min_correspondence_inliers)  # type: ignore[attr-defined]
         return cls(dim=int(dim or DESCRIBER_DIMS[describer]), **overrides)  # type: ignore[arg-type]
 

@@ -399,7 +399,7 @@ class MapServer:
         from mapserver.loops import LoopCloser, LoopConfig
 
         self.config = config
-        self.loop_config = config.loops or LoopConfig()
+        self.loop_config = config.loops or LoopConfig.for_describer(config.describer or "fpfh")
         graph_config = config.graph
         if config.prior_map is not None:  # the prior map's frame is the map frame
             import dataclasses

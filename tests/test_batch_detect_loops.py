@@ -154,3 +154,18 @@ def test_register_top_takes_the_nearest_verified_candidate(revisit_sequence, fpf
             re, te = registration_errors(np.reshape(d3["T"], (4, 4)), np.linalg.inv(P[d3["match"]]) @ P[q])
             assert re[0] < 2.0 and te[0] < 0.5, (q, d3["match"], re, te)
     assert compared >= len(revisit_sequence.planted)
+
+
+def test_the_nearest_verified_registration_is_chosen_and_the_first_when_none_verifies():
+    from types import SimpleNamespace
+
+    from pinnet.batch.detect_loops import _nearest_verified
+
+    def reg(accepted: bool, shift: float):
+        T = np.eye(4)
+        T[:3, 3] = [shift, 0.0, 0.0]
+        return SimpleNamespace(T=T, verdict=SimpleNamespace(accepted=accepted))
+
+    assert _nearest_verified([reg(True, 7.0), reg(False, 0.5), reg(True, 3.0), reg(True, 4.0)]) == 2
+    assert _nearest_verified([reg(False, 7.0), reg(False, 0.5)]) == 0
+    assert _nearest_verified([reg(True, 2.0)]) == 0

@@ -129,16 +129,21 @@ def _local(seq, out: Path, local: LocalDescriber, cfg: EngineConfig, progress: b
                 T = verdict = None
                 error = None
                 if cands and cfg.register:
-                    try:
-                        with timer("register"):
-                            regs = [engine.register(i, desc, c.frame_index, lambda k: scan if k == i else seq[k])
-                                    for c in cands]
-                        pick = _nearest_verified(regs)
-                        cand, T, verdict = cands[pick], regs[pick].T, regs[pick].verdict.accepted
-                        registered += len(regs)
+                    regs, errors = [], []
+                    with timer("register"):
+                        for c in cands:
+                            try:
+                                regs.append((c, engine.register(i, desc, c.frame_index,
+                                                                lambda k: scan if k == i else seq[k])))
+                            except ValueError as exc:    # e.g. that match's scan became unreadable
+                                errors.append(f"cannot register with frame {c.frame_index}: {exc}")
+                    if regs:
+                        cand, reg = regs[_nearest_verified([r for _, r in regs])]
+                        T, verdict = reg.T, reg.verdict.accepted
+                        registered += 1                 # queries registered, like accepted
                         accepted += int(verdict)
-                    except ValueError as exc:    # e.g. the match's scan became unreadable
-                        error = f"cannot register: {exc}"
+                    else:
+                        error = "; ".join(errors)
                 matched += cand is not None
                 engine.add(i, desc)
                 line = {"query": i, "match": None if cand is None else cand.frame_index,

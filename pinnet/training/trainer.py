@@ -109,11 +109,11 @@ def _validate(model, loss_fn, val: PairSet, cfg: TrainConfig) -> tuple[float, fl
 
 def _plot(log_path: Path, png: Path) -> None:
     """Redraw the training curves; a plotting problem never stops a run."""
-    from .plot import plot_training_log
-
     try:
+        from .plot import plot_training_log
+
         plot_training_log(log_path, png, title=str(log_path.parent.name))
-    except (OSError, ValueError, KeyError) as exc:
+    except Exception as exc:  # noqa: BLE001 - a figure is never worth a training run
         print(f"warning: cannot draw {png}: {exc}", file=sys.stderr)
 
 
