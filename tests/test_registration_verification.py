@@ -89,6 +89,7 @@ def test_each_describer_gets_its_own_tuned_thresholds():
     from pinnet.registration.verification import TUNED
 
     assert VerificationConfig.for_describer("fpfh") == VerificationConfig()
+    assert VerificationConfig.for_describer("pinnet") != VerificationConfig()   # tuned for its weights
     assert VerificationConfig.for_describer("a-describer-nobody-tuned") == VerificationConfig()
     for name, tuned in TUNED.items():
         assert VerificationConfig.for_describer(name) == tuned

@@ -72,6 +72,15 @@ class VerificationConfig:
 #: keeps a few hundred keypoints, FPFH a thousand), so one describer's thresholds do not fit another.
 TUNED: dict[str, VerificationConfig] = {
     "fpfh": VerificationConfig(),
+    # The shipped PinNet weights (pinnet/weights/pinnet-cpu.pt, training step 6250), chosen by
+    # the same three rules under the shipped covariance calibration: ``python -m
+    # pinnet.registration.tuning collect --describer pinnet --seeds 100-114`` then ``fit`` on
+    # worlds 100-109 with ``--default-calibration`` (HDL-64; 135 loop pairs, 190 wrong
+    # candidates): 96.3 % of the loops accepted, 99.5 % of the wrong candidates rejected (the
+    # one accepted is > 30 m apart but registered correctly), 0 wrong poses accepted. On worlds
+    # 110-114 (not used for choosing): 97.8 % of 45 loops accepted, 100 % of 80 wrong rejected.
+    # Retune whenever the weights change.
+    "pinnet": VerificationConfig(min_inlier_ratio=0.39, max_gicp_error=76.0, min_correspondence_inliers=9),
 }
 
 
