@@ -40,8 +40,8 @@ cheapest usable descriptor: OPQ + PQ 32 x 8 bit (relative reconstruction error
 |x - x^| / |x| 0.33-0.37 for 50-10 OPQ iterations, against 0.47 for plain PQ, same bytes) plus
 one byte of stored error, which re-ranking subtracts. Scores are uint8 (they only rank and
 weight keypoints): the 384 B saved leave ~1 KB for the message envelope under 16 KiB (600 B
-under 16,000 B). Whether F1-max stays within 0.005 of fp32 must be measured on the trained
-network (``distortion_report`` takes any codec); the synthetic model is pessimistic: its
+under 16,000 B). With the shipped PinNet weights on a held-out sequence it does (+0.002, bench/wire_size.py,
+docs/BENCHMARKS.md); the synthetic model is pessimistic: its
 descriptors need ~128 of 256 dimensions for 93 % of the variance, learned ones are usually
 lower-rank, where PQ and PCA both do better.
 
