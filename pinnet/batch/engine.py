@@ -15,7 +15,7 @@ Database configuration without trained codebooks
     (smaller temporaries; measured on the shared 2-core machine, single-threaded).
 
 Registration
-    The best candidate is registered with the engine's default :class:`RegistrationConfig`
+    The best candidate (``register_top`` of them in detect-loops) is registered with the engine's default :class:`RegistrationConfig`
     (mutual matches, consistency clique, SVD, GICP) from the query's full description to the
     stored (capped, fp16) description of the match, on dense clouds prepared from the scans
     (``GicpConfig().voxel``); then :func:`~pinnet.registration.verify`. The match's cloud is
