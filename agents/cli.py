@@ -76,6 +76,11 @@ def run(
                                              help="Keypoints per keyframe, by saliency (default 1000 fpfh, 384 pinnet)."),
     float32_descriptors: bool = typer.Option(False, "--float32-descriptors",
                                              help="Send float32 descriptors (default float16)."),
+    compact: bool = typer.Option(False, "--compact", help="pinnet only: send compact keyframes (~15 KB: int16 "
+                                 "keypoints, uint8 scores, descriptor codes of the shared wire codec) instead "
+                                 "of float16 descriptors (~150 KB). The map server needs the same codec."),
+    codec: Path | None = typer.Option(None, "--codec", help="Wire codec for --compact (default: $PINNET_CODEC or "
+                                                            "the packaged pinnet-cpu.codec.npz)."),
     rate: str = typer.Option("1.0", "--rate", help="Playback speed relative to the scans' stamps, or 'max'."),
     outbox: Path | None = typer.Option(None, "--outbox", help="Outbox folder (default "
                                                               "~/.local/state/pinnet-agent/<fleet>/<robot>). "
@@ -98,6 +103,9 @@ def run(
     descriptors -> published over Zenoh, kept in an on-disk outbox until the map server
     acknowledges them; serves dense scans on request and reports its pose in the shared map."""
     rate_value = _parse_rate(rate)
+    if compact and float32_descriptors:
+        raise typer.BadParameter("--compact sends descriptor codes; it cannot be combined with --float32-descriptors",
+                                 param_hint="--compact")
     frame_range = _parse_frames(frames)
     if not connect and not listen and not multicast_scouting:
         raise typer.BadParameter("give the map server's endpoint, e.g. --connect tcp/127.0.0.1:7447 "
@@ -119,7 +127,9 @@ def run(
         zenoh=ZenohConfig(tuple(connect), tuple(listen), mode or (None if zenoh_file else "peer"), multicast_scouting,
                           user, password, file=zenoh_file),
         odometry_file=odometry,
-        describer=DescriberConfig(describer, max_keypoints, "float32" if float32_descriptors else "float16", weights),
+        describer=DescriberConfig(describer, max_keypoints,
+                                  "compact" if compact else "float32" if float32_descriptors else "float16",
+                                  weights, codec),
         rate=rate_value, outbox=outbox, frames=frame_range, trajectory_out=trajectory_out,
         exit_after_idle=exit_after_idle, progress=not quiet,
         keyframes=KeyframeConfig(keyframe_distance, keyframe_rotation),

@@ -5,7 +5,12 @@ Both describers see the raw scan; the dense scan that the map server may ask for
 same scan after the describer's own range crop, voxelised at GicpConfig().voxel (0.4 m,
 what the server's GICP uses) with small-gicp's voxel grid, float32 in the lidar frame.
 Keypoints are capped by saliency (`max_keypoints`: 1000 for fpfh, 384 for pinnet by
-default); descriptors travel as float16 unless `descriptor_dtype` says float32.
+default); descriptors travel as float16 unless `descriptor_dtype` says float32 or "compact".
+
+Compact keyframes (pinnet only): the shared wire codec (``pinnet fit-codec``, shipped beside
+the weights) caps the keypoints at its own 384 and sends int16 keypoints, uint8 scores and
+33-byte descriptor codes (OPQ + PQ 32 x 8 + an error byte) named by the codec's id, without
+normals: ~15 KB per keyframe instead of ~150 KB. The map server must hold the same codec.
 """
 
 from __future__ import annotations
@@ -34,8 +39,9 @@ class DescriberConfig:
     # measured with it; PinNet is one flag on both sides (--describer pinnet).
     name: str = "fpfh"
     max_keypoints: int | None = None     # None: DEFAULT_MAX_KEYPOINTS[name]
-    descriptor_dtype: str = "float16"    # or "float32"
+    descriptor_dtype: str = "float16"    # or "float32", or "compact" (pinnet: the wire codec's codes)
     weights: Path | None = None          # pinnet only; None: PINNET_WEIGHTS or the packaged file
+    codec: Path | None = None            # compact only; None: PINNET_CODEC or the packaged file
     dense_voxel: float | None = None     # None: pinnet.registration.GicpConfig().voxel
 
     def keypoint_cap(self) -> int:
@@ -68,9 +74,13 @@ class KeyframeBuilder:
     def __init__(self, config: DescriberConfig = DescriberConfig()) -> None:
         if config.name not in DESCRIBERS:
             raise DescriberError(f"unknown describer {config.name!r}; choose {' or '.join(DESCRIBERS)}")
-        if config.descriptor_dtype not in ("float16", "float32"):
-            raise DescriberError(f"descriptor dtype must be float16 or float32, got {config.descriptor_dtype!r}")
+        if config.descriptor_dtype not in ("float16", "float32", "compact"):
+            raise DescriberError(f"descriptor dtype must be float16, float32 or compact, got "
+                                 f"{config.descriptor_dtype!r}")
         self.config = config
+        self.codec, self.codec_id = None, None
+        if config.descriptor_dtype == "compact":
+            self.codec, self.codec_id = _load_codec(config)
         if config.name == "fpfh":
             from pinnet.describers.fpfh import FPFHDescriber
 
@@ -93,6 +103,9 @@ class KeyframeBuilder:
     def build(self, robot: str, seq: int, frame_index: int, stamp: float, points: np.ndarray,
               odom_pose: np.ndarray, odom_cov: np.ndarray) -> tuple[Keyframe, np.ndarray]:
         desc = self.describer.describe(points).top(self.config.keypoint_cap())
+        dense = dense_scan(_crop(points, self.max_range, self.min_range), self.dense_voxel)
+        if self.codec is not None:
+            return self._compact(robot, seq, frame_index, stamp, desc, odom_pose, odom_cov), dense
         normals = None
         if desc.normals is not None and len(desc):
             n = np.asarray(desc.normals, np.float64)
@@ -107,8 +120,45 @@ class KeyframeBuilder:
             scores=np.ascontiguousarray(desc.scores, np.float32),
             normals=normals,
         )
-        dense = dense_scan(_crop(points, self.max_range, self.min_range), self.dense_voxel)
         return keyframe, dense
+
+    def _compact(self, robot: str, seq: int, frame_index: int, stamp: float, desc, odom_pose: np.ndarray,  # noqa: ANN001
+                 odom_cov: np.ndarray) -> Keyframe:
+        enc = self.codec.encode(desc)
+        k = len(enc)
+        return Keyframe(
+            robot=robot, seq=int(seq), stamp=float(stamp), frame_index=int(frame_index),
+            odom_pose=np.ascontiguousarray(odom_pose, np.float64),
+            odom_cov=np.ascontiguousarray(odom_cov, np.float64),
+            keypoints=np.ascontiguousarray(enc.keypoints).view(np.int16).reshape(k, 3),
+            keypoint_quant=np.ascontiguousarray(enc.header[:6], np.float32),
+            scores=np.ascontiguousarray(enc.scores[:, 0]),
+            score_quant=np.ascontiguousarray(enc.header[6:8], np.float32),
+            descriptors=np.ascontiguousarray(enc.descriptors),
+            descriptor_codec=self.codec_id,
+        )
+
+
+def _load_codec(config: DescriberConfig):  # noqa: ANN202
+    """The wire codec for compact keyframes and its id; DescriberError when it cannot serve."""
+    from pinnet.retrieval.codec_file import CodecFileError, codec_id, default_codec_path, load_codec
+
+    if config.name != "pinnet":
+        raise DescriberError("compact keyframes need --describer pinnet (the codec is fitted on PinNet descriptors)")
+    path = Path(config.codec) if config.codec is not None else default_codec_path()
+    try:
+        codec, _ = load_codec(path)
+    except FileNotFoundError:
+        raise DescriberError(f"compact keyframes: no codec file {path} (pinnet fit-codec --out {path})") from None
+    except CodecFileError as exc:
+        raise DescriberError(f"compact keyframes: {exc}") from None
+    cfg = codec.config
+    if cfg.keypoints != "int16" or cfg.scores != "uint8" or cfg.descriptors not in ("pq", "int8_dim"):
+        raise DescriberError(f"compact keyframes: codec {path} must code int16 keypoints, uint8 scores and byte "
+                             f"descriptor codes (it has {cfg.keypoints}, {cfg.scores}, {cfg.descriptors})")
+    if codec.dim != 256:
+        raise DescriberError(f"compact keyframes: codec {path} is for {codec.dim}-d descriptors, PinNet's are 256-d")
+    return codec, codec_id(codec)
 
 
 def _load_pinnet(weights: Path | None):

@@ -15,6 +15,10 @@ differ only in what the wire carries) are fitted on descriptions of scans
 from *training* worlds (seeds 0-99, ``--fit-seeds``), never on the evaluated sequences, as
 they would be shipped with the weights.
 
+``--codec`` adds a row for the fleet's wire codec file (default: the packaged
+pinnet-cpu.codec.npz, fitted by ``pinnet fit-codec`` the same way on the same worlds), so the
+file robots actually use is measured, not only a codec fitted like it.
+
 Bytes are the keyframe's descriptor payload as the codec counts it (keypoints, descriptors,
 scores and their headers), without the message envelope (robot, pose, covariance: ~0.5 KB).
 """
@@ -44,11 +48,12 @@ from pinnet.batch.evaluate import evaluate_loops, write_json  # noqa: E402
 from pinnet.batch.jsonl import JsonLinesWriter  # noqa: E402
 from pinnet.batch.scans import open_scans  # noqa: E402
 from pinnet.description import Description  # noqa: E402
-from pinnet.progress import progress_bar  # noqa: E402
 from pinnet.retrieval import DatabaseConfig, DescriptorDatabase  # noqa: E402
+from pinnet.retrieval.codec_file import codec_id, default_codec_path, load_codec  # noqa: E402
 from pinnet.retrieval.compression import CompressionConfig  # noqa: E402
 from pinnet.retrieval.global_key import GlobalKeyConfig  # noqa: E402
 from pinnet.retrieval.index import IndexConfig  # noqa: E402
+from pinnet.training.codec import describe_scans, training_scans  # noqa: E402
 from pinnet.training.splits import TRAIN_SEEDS, parse_seeds  # noqa: E402
 
 ALL_KEYPOINTS = 4096  # the database's row width for "no cap" (PinNet gives a few hundred)
@@ -78,16 +83,6 @@ def database_config(compression: CompressionConfig) -> DatabaseConfig:
                           rerank_precision="float32")
 
 
-def describe_all(describer, scans, desc: str) -> list[Description]:  # noqa: ANN001
-    bar = progress_bar(len(scans), desc, "scan")
-    out = []
-    for i in range(len(scans)):
-        out.append(describer.describe(scans[i]))
-        bar.update(1)
-    bar.close()
-    return out
-
-
 def cached_descriptions(path: Path, make) -> list[Description]:  # noqa: ANN001
     """Descriptions from ``path`` (npz) or made and written there."""
     if path.is_file():
@@ -101,25 +96,6 @@ def cached_descriptions(path: Path, make) -> list[Description]:  # noqa: ANN001
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez(path, **arrays)
     return descs
-
-
-def training_scans(seeds: list[int], frames: int, every: int) -> list[np.ndarray]:
-    """Scans of training worlds: one robot each, every ``every``-th of ``frames`` frames."""
-    from pinnet.simulator import SimulationConfig, World, plan_fleet, sensor_profile
-    from pinnet.simulator.lidar import LidarSimulator
-
-    styles, sensors = ("town", "campus", "industrial"), ("hdl64", "os1-64", "vlp16")
-    out = []
-    for k, seed in enumerate(seeds):
-        style, sensor = styles[k % 3], sensors[k % 3]
-        world = World(seed, style)
-        poses = next(iter(plan_fleet(world, SimulationConfig(world_seed=seed, style=style, robots=1,
-                                                             frames=frames, sensor=sensor)).values()))
-        prof = sensor_profile(sensor)
-        lidar = LidarSimulator(world, prof)
-        for f in range(0, len(poses), every):
-            out.append(lidar.scan(poses[f], f / prof.rate_hz, f, np.random.default_rng([seed, 3, 0, f])))
-    return out
 
 
 def run_setting(descs: list[Description], db: DescriptorDatabase, out: Path) -> None:
@@ -145,7 +121,16 @@ def main() -> None:
     ap.add_argument("--fit-frames", type=int, default=600)
     ap.add_argument("--fit-every", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2, help="describer threads")
+    ap.add_argument("--codec", default="default", help="also measure this wire codec file (pinnet fit-codec; "
+                    "'default': the packaged one when it exists, 'none': skip)")
     args = ap.parse_args()
+    shipped = None
+    if args.codec != "none":
+        path = default_codec_path() if args.codec == "default" else Path(args.codec)
+        if path.is_file():
+            shipped, _ = load_codec(path)
+        elif args.codec != "default":
+            raise SystemExit(f"--codec {path}: no such file")
     fit_seeds = parse_seeds(args.fit_seeds)
     if not set(fit_seeds) <= set(TRAIN_SEEDS):
         raise SystemExit(f"--fit-seeds must be training worlds ({min(TRAIN_SEEDS)}-{max(TRAIN_SEEDS)})")
@@ -157,7 +142,7 @@ def main() -> None:
     cache = args.work / f"descriptions-{hashlib.sha1(weights_path.read_bytes()).hexdigest()[:10]}"
 
     fit = cached_descriptions(cache / f"fit-{args.fit_seeds}-{args.fit_frames}-{args.fit_every}.npz",
-                              lambda: describe_all(describer, training_scans(fit_seeds, args.fit_frames,
+                              lambda: describe_scans(describer, training_scans(fit_seeds, args.fit_frames,
                                                                              args.fit_every), "fit scans"))
     print(f"# Wire size against F1max ({len(fit)} training-world descriptions fit the codebooks; "
           f"weights {args.weights or 'default'})\n")
@@ -166,14 +151,19 @@ def main() -> None:
         seq = simulated(args.work, spec)
         scans = open_scans(seq)
         name = f"seed{spec['seed']}-{spec['style']}-{spec['sensor']}-{spec['frames']}"
-        descs = cached_descriptions(cache / f"{name}.npz", lambda: describe_all(describer, scans, name))
+        descs = cached_descriptions(cache / f"{name}.npz", lambda: describe_scans(describer, scans, name))
         counts = np.array([len(d) for d in descs])
         res_dir = args.work / f"wire-{name}"
         res_dir.mkdir(parents=True, exist_ok=True)
         files, names, rows = [], [], []
-        for label, comp in settings().items():
+        table = dict(settings())
+        if shipped is not None:
+            table[f"shipped wire codec {codec_id(shipped)}"] = shipped.config
+        for label, comp in table.items():
             cfg = database_config(comp)
             db = DescriptorDatabase.fitted(256, fit, cfg)
+            if label.startswith("shipped wire codec"):   # the fleet's file, same key model as the rows above
+                db = DescriptorDatabase(256, cfg, shipped, db.key_model)
             out = res_dir / f"setting{len(files)}.jsonl"
             run_setting(descs, db, out)
             files.append(out)

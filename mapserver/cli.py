@@ -63,6 +63,9 @@ def serve(
     describer: str = typer.Option("fpfh", "--describer", help="Describer the robots use: fpfh (33-d) or pinnet."),
     describer_dim: int = typer.Option(None, "--describer-dim", min=1,
                                       help="Descriptor dimension (default: the describer's, 33 / 256)."),
+    codecs: list[Path] = typer.Option([], "--codec", help="Wire codec file (pinnet fit-codec) of robots that send "
+                                      "compact keyframes (repeatable; the packaged pinnet-cpu.codec.npz is always "
+                                      "known)."),
     exclude: int = typer.Option(50, "--exclude", min=0, help="Same-robot loops only with keyframes more than "
                                                               "this many keyframes back."),
     scan_timeout: float = typer.Option(2.0, "--scan-timeout", min=0.01, help="Seconds to wait for a dense scan."),
@@ -102,7 +105,7 @@ def serve(
         config = ServerConfig(fleet=fleet, record=record, out=out, resume=resume, overwrite=overwrite,
                               merge_logs=tuple(merge_logs), archive_scans=archive_scans,
                               prior_map=None if prior_map is None else PriorMapConfig(prior_map, localize_every),
-                              describer=describer,
+                              describer=describer, codecs=tuple(codecs),
                               zenoh=ZenohConfig(mode=mode, listen=tuple(listen), connect=tuple(connect),  # type: ignore[arg-type]
                                                 multicast_scouting=multicast, extra=tuple(extra), file=zenoh_file),
                               scan_timeout_s=scan_timeout, loops=loops,
@@ -121,8 +124,8 @@ def serve(
         stop.set()
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
-    server = MapServer(config)
     try:
+        server = MapServer(config)      # loads the --codec files: a bad one is reported here
         server.start()
     except (FileExistsError, FileNotFoundError, ValueError) as exc:
         print(f"pinnet-mapserver: {exc}", file=sys.stderr)

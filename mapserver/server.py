@@ -35,7 +35,8 @@ Rejection reasons (status ``rejected_messages``)
     ``bad_key``, ``malformed`` (not msgpack, truncated, empty), ``unsupported_version``,
     ``wrong_kind``, ``non_finite``, ``oversized``, ``invalid`` (any other protocol rule),
     ``robot_mismatch`` / ``seq_mismatch`` (body vs key), ``descriptor_dim`` (not this
-    server's describer), ``gap_overflow`` (too far ahead of the robot's next seq),
+    server's describer), ``unknown_codec`` (compact descriptor codes of a codec this server
+    does not hold, ``mapserver.wire_codecs``), ``gap_overflow`` (too far ahead of the robot's next seq),
     ``backlog_full`` and ``queue_overflow`` (load shedding; the robot resends). Per robot,
     ``rejected`` counts loop candidates that failed verification, and a candidate is counted
     for both robots it joins.
@@ -186,6 +187,8 @@ class ServerConfig:
     #: map/localize answers single keyframes. None: the first robot defines the map frame.
     prior_map: Any = None
     describer: str | None = None              # the robots' describer by name (checked against the prior map)
+    #: Wire codec files (pinnet fit-codec) for compact keyframes, besides the packaged one.
+    codecs: tuple[Path, ...] = ()
 
     def __post_init__(self) -> None:
         protocol.check_fleet_id(self.fleet, "fleet")
@@ -413,6 +416,9 @@ class MapServer:
         self._loc_last: dict[str, int] = {}          # robot -> seq of its last localisation attempt
         self._anchored: set[str] = set()
         self.closer = LoopCloser(self.loop_config)
+        from mapserver.wire_codecs import WireCodecs
+
+        self.codecs = WireCodecs(config.codecs)
         self._inbox = _Inbox(config.inbox_max_items, config.inbox_max_bytes)
         self._robots: dict[str, _Robot] = {}
         self._ready: collections.deque[Keyframe] = collections.deque()
@@ -768,7 +774,15 @@ class MapServer:
             self._reject(key, reject_reason(exc), str(exc), data)
             return None
         assert isinstance(msg, Keyframe)
-        if msg.descriptor_dim != self.loop_config.dim:
+        if msg.coded:
+            from mapserver.wire_codecs import UnknownCodec
+
+            try:
+                self.codecs.codec(msg.descriptor_codec, self.loop_config.dim)  # type: ignore[arg-type]
+            except UnknownCodec as exc:
+                self._reject(key, "unknown_codec", str(exc), data)
+                return None
+        elif msg.descriptor_dim != self.loop_config.dim:
             self._reject(key, "descriptor_dim", f"descriptor dimension {msg.descriptor_dim}, this server "
                          f"expects {self.loop_config.dim} (--describer-dim)", data)
             return None
@@ -1101,14 +1115,11 @@ class MapServer:
         r.keyframes += 1
         self._current = (robot, seq)
         self._changed_since_full = True
-        top = np.argsort(-kf.scores, kind="stable")[: self.config.map_points_per_keyframe]
+        top = np.argsort(-kf.float_scores(), kind="stable")[: self.config.map_points_per_keyframe]
         self._kf_info[(robot, seq)] = _KeyframeInfo(kf.stamp, kf.frame_index, np.array(kf.odom_pose),
-                                                    np.array(kf.keypoints[np.sort(top)], dtype=np.float32))
-        from pinnet.description import Description
-
-        normals = None if kf.normals is None else np.array(kf.normals)
-        desc = Description(np.array(kf.keypoints), np.array(kf.descriptors), np.array(kf.scores), normals)
+                                                    np.array(kf.float_keypoints()[np.sort(top)], dtype=np.float32))
         try:
+            desc = self.codecs.description(kf, self.loop_config.dim)
             # On replay the journal already holds the candidates: only store the description.
             return self.closer.add_keyframe(robot, seq, desc, propose=propose and not self._replaying)
         except ValueError as exc:  # the keyframe stays in the graph, without loop candidates

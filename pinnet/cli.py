@@ -135,6 +135,45 @@ def train(
     print(json.dumps(summary, indent=1, default=float))
 
 
+@app.command("fit-codec", epilog="Example: pinnet fit-codec --out pinnet/weights/pinnet-cpu.codec.npz")
+def fit_codec(
+    out: Path = typer.Option(..., "--out", help="Codec file to write (.npz)."),
+    weights: Path = typer.Option(None, "--weights", help="PinNet checkpoint (default: PINNET_WEIGHTS or "
+                                 "pinnet/weights/pinnet-cpu.pt)."),
+    fit_seeds: str = typer.Option("0-2", "--fit-seeds", help="Training worlds whose scans fit the codebooks."),
+    frames: int = typer.Option(600, "--frames", min=1, help="Frames of each world's drive."),
+    every: int = typer.Option(3, "--every", min=1, help="Keep every N-th frame."),
+    threads: int = typer.Option(2, "--threads", min=1, help="Describer threads."),
+) -> None:
+    """Fit the wire codec (OPQ + PQ 32 x 8 codebooks, 384 keypoints) that robots and the map
+    server share for compact keyframes (~15 KB instead of ~150 KB with fp16 PinNet
+    descriptors), on PinNet descriptions of scans of training worlds."""
+    import hashlib
+
+    from pinnet.batch.describers import make_describer
+    from pinnet.model import DEFAULT_WEIGHTS
+    from pinnet.training.codec import describe_scans, fit_wire_codec, training_scans
+    from pinnet.training.splits import TRAIN_SEEDS, parse_seeds
+
+    seeds = parse_seeds(fit_seeds)
+    if not set(seeds) <= set(TRAIN_SEEDS):
+        raise typer.BadParameter(f"--fit-seeds must be training worlds ({TRAIN_SEEDS.start}-{TRAIN_SEEDS.stop - 1})")
+    import os
+
+    weights_path = Path(weights or os.environ.get("PINNET_WEIGHTS") or DEFAULT_WEIGHTS)
+    try:
+        describer = make_describer("pinnet", None if weights is None else str(weights), threads)
+    except Exception as exc:  # noqa: BLE001 - no weights / bad file: one clear line
+        raise _batch_failure(exc) from None
+    descs = describe_scans(describer, training_scans(seeds, frames, every), "fit scans")
+    provenance = {"weights_sha256": hashlib.sha256(weights_path.read_bytes()).hexdigest(), "fit_seeds": seeds,
+                  "frames": frames, "every": every, "descriptions": len(descs)}
+    codec = fit_wire_codec(descs, out, provenance)
+    from pinnet.retrieval.codec_file import codec_id
+
+    print(f"wrote {out}: codec {codec_id(codec)} fitted on {len(descs)} descriptions of worlds {fit_seeds}")
+
+
 # ---- batch tools (pinnet.batch): describe, detect-loops, register-pairs, evaluate ------------
 
 def _batch_failure(exc: Exception) -> typer.Exit:

@@ -40,6 +40,8 @@ from .keys import (
 )
 from .messages import (
     DESCRIPTOR_DTYPES,
+    KEYPOINT_DTYPES,
+    SCORE_DTYPES,
     MESSAGE_TYPES,
     AcceptedLoop,
     Ack,
@@ -74,6 +76,8 @@ __all__ = [
     "Ack",
     "MESSAGE_TYPES",
     "DESCRIPTOR_DTYPES",
+    "KEYPOINT_DTYPES",
+    "SCORE_DTYPES",
     # codec
     "encode",
     "decode",

@@ -7,6 +7,8 @@ covariance and keypoint set each time.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -71,7 +73,11 @@ def example_keyframe(
     with_global_key: bool = True,
     seed: int = 0,
 ) -> Keyframe:
-    """A valid Keyframe; descriptor_dtype is one of float32, float16, int8."""
+    """A valid Keyframe; descriptor_dtype is one of float32, float16, int8, or "compact" (the
+    schema-2 form: int16 keypoints, uint8 scores, 33-byte uint8 codes of a made-up codec)."""
+    if descriptor_dtype == "compact":
+        return _compact(example_keyframe(robot, seq, num_keypoints=num_keypoints, descriptor_dim=descriptor_dim,
+                                         with_normals=False, with_global_key=with_global_key, seed=seed), seed)
     rng = np.random.default_rng(seed)
     k = num_keypoints
     descriptors = rng.normal(size=(k, descriptor_dim)).astype(np.float32)
@@ -98,6 +104,26 @@ def example_keyframe(
         normals=normals.astype(np.float32) if with_normals else None,
         global_key=rng.normal(size=256).astype(np.float32) if with_global_key else None,
         descriptor_scale=scale,
+    )
+
+
+def _compact(kf: Keyframe, seed: int) -> Keyframe:
+    """kf with its keypoints and scores integer-coded and random 33-byte descriptor codes."""
+    kp, sc = kf.keypoints, kf.scores
+    lo, hi = (kp.min(0), kp.max(0)) if len(kp) else (np.zeros(3, np.float32), np.zeros(3, np.float32))
+    offset = ((lo + hi) / 2).astype(np.float32)
+    step = np.maximum((hi - lo) / 2 / 32767, 1e-6).astype(np.float32)
+    s_lo = float(sc.min()) if len(sc) else 0.0
+    s_step = max((float(sc.max()) - s_lo) / 255, 1e-6) if len(sc) else 1.0
+    codes = np.random.default_rng(seed + 1).integers(0, 256, size=(len(kp), 33)).astype(np.uint8)
+    return dataclasses.replace(
+        kf,
+        keypoints=np.rint((kp - offset) / step).astype(np.int16),
+        keypoint_quant=np.r_[offset, step].astype(np.float32),
+        scores=np.rint((sc - s_lo) / s_step).astype(np.uint8),
+        score_quant=np.array([s_lo, s_step], np.float32),
+        descriptors=codes,
+        descriptor_codec="example-pq32x8e",
     )
 
 

@@ -46,7 +46,9 @@ from .version import SCHEMA_VERSION
 
 __all__ = [
     "DESCRIPTOR_DTYPES",
+    "KEYPOINT_DTYPES",
     "MESSAGE_TYPES",
+    "SCORE_DTYPES",
     "AcceptedLoop",
     "Ack",
     "Keyframe",
@@ -60,8 +62,13 @@ __all__ = [
     "Wire",
 ]
 
-#: Local-descriptor dtypes a Keyframe may carry; int8 needs Keyframe.descriptor_scale.
-DESCRIPTOR_DTYPES: Final[tuple[str, ...]] = ("float32", "float16", "int8")
+#: Local-descriptor dtypes a Keyframe may carry; int8 needs Keyframe.descriptor_scale, uint8
+#: rows are codes of the codec named by Keyframe.descriptor_codec (since schema version 2).
+DESCRIPTOR_DTYPES: Final[tuple[str, ...]] = ("float32", "float16", "int8", "uint8")
+#: Keypoint dtypes; int16 needs Keyframe.keypoint_quant (since schema version 2).
+KEYPOINT_DTYPES: Final[tuple[str, ...]] = ("float32", "int16")
+#: Saliency-score dtypes; uint8 needs Keyframe.score_quant (since schema version 2).
+SCORE_DTYPES: Final[tuple[str, ...]] = ("float32", "uint8")
 
 
 class Wire(enum.Enum):
@@ -135,6 +142,13 @@ class Keyframe(Message):
     odom_pose maps keyframe coordinates into the robot's odometry frame; odom_cov is its
     6x6 covariance in gtsam's tangent order [rotation, translation]. Row i of keypoints,
     descriptors, scores (and normals) belong to the same keypoint.
+
+    Compact form (schema version 2), for radio links: int16 keypoints with ``keypoint_quant``
+    (per-axis offset and step), uint8 scores with ``score_quant`` (offset, step), and uint8
+    descriptor *codes* (bytes per keypoint) of a fitted codec named by ``descriptor_codec``
+    (e.g. a product quantiser shipped beside the network weights). The protocol checks the
+    shapes and the naming; only a receiver that holds the named codec can read the codes,
+    and :meth:`float_descriptors` refuses them.
     """
 
     robot: str = field(metadata=_wire(Wire.STR))
@@ -143,24 +157,57 @@ class Keyframe(Message):
     frame_index: int = field(metadata=_wire(Wire.INT))  #: index of the source scan
     odom_pose: NDArray[np.float64] = field(metadata=_wire(Wire.ARRAY))  #: (4, 4)
     odom_cov: NDArray[np.float64] = field(metadata=_wire(Wire.ARRAY))  #: (6, 6)
-    keypoints: NDArray[np.float32] = field(metadata=_wire(Wire.ARRAY))  #: (K, 3)
+    keypoints: NDArray[Any] = field(metadata=_wire(Wire.ARRAY))  #: (K, 3), KEYPOINT_DTYPES
     descriptors: NDArray[Any] = field(metadata=_wire(Wire.ARRAY))  #: (K, D), DESCRIPTOR_DTYPES
-    scores: NDArray[np.float32] = field(metadata=_wire(Wire.ARRAY))  #: (K,) saliency
+    scores: NDArray[Any] = field(metadata=_wire(Wire.ARRAY))  #: (K,) saliency, SCORE_DTYPES
     normals: NDArray[np.float32] | None = _optional(Wire.ARRAY)  #: (K, 3) unit vectors
     global_key: NDArray[np.float32] | None = _optional(Wire.ARRAY)  #: (G,) retrieval key
     #: int8 descriptors mean descriptors * descriptor_scale; required for int8, else None.
     descriptor_scale: float | None = _optional(Wire.FLOAT)
+    #: uint8 descriptors are codes of this codec (its id, a token); required for uint8, else None.
+    descriptor_codec: str | None = _optional(Wire.STR)
+    #: int16 keypoints mean offset + keypoints * step, as [offset x, y, z, step x, y, z] (6,).
+    keypoint_quant: NDArray[np.float32] | None = _optional(Wire.ARRAY)
+    #: uint8 scores mean offset + scores * step, as [offset, step] (2,).
+    score_quant: NDArray[np.float32] | None = _optional(Wire.ARRAY)
 
     @property
     def num_keypoints(self) -> int:
         return int(self.keypoints.shape[0])
 
     @property
+    def coded(self) -> bool:
+        """Whether the descriptors are codes of ``descriptor_codec`` rather than values."""
+        return self.descriptors.dtype == np.uint8
+
+    def float_keypoints(self) -> NDArray[np.float32]:
+        """Keypoints as float32, de-quantised when they travel as int16."""
+        if self.keypoints.dtype == np.int16:
+            assert self.keypoint_quant is not None  # guaranteed by validation
+            q = self.keypoint_quant.astype(np.float32)
+            out: NDArray[np.float32] = self.keypoints.astype(np.float32) * q[3:6] + q[:3]
+            return out
+        return self.keypoints.astype(np.float32, copy=False)
+
+    def float_scores(self) -> NDArray[np.float32]:
+        """Saliency scores as float32, de-quantised when they travel as uint8."""
+        if self.scores.dtype == np.uint8:
+            assert self.score_quant is not None  # guaranteed by validation
+            q = self.score_quant.astype(np.float32)
+            out: NDArray[np.float32] = self.scores.astype(np.float32) * q[1] + q[0]
+            return out
+        return self.scores.astype(np.float32, copy=False)
+
+    @property
     def descriptor_dim(self) -> int:
         return int(self.descriptors.shape[1])
 
     def float_descriptors(self) -> NDArray[np.float32]:
-        """Descriptors as float32, de-quantised when they travel as int8."""
+        """Descriptors as float32, de-quantised when they travel as int8. Codes (uint8) need
+        their codec, which this package does not hold: ValueError."""
+        if self.coded:
+            raise ValueError(f"Keyframe descriptors are codes of codec {self.descriptor_codec!r}; "
+                             "decode them with that codec")
         if self.descriptors.dtype == np.int8:
             assert self.descriptor_scale is not None  # guaranteed by validation
             scaled: NDArray[np.float32] = self.descriptors.astype(np.float32) * np.float32(
@@ -182,11 +229,13 @@ class Keyframe(Message):
         cov = check_array(self.odom_cov, f"{w}.odom_cov", dtypes=("float64",), shape=(6, 6))
         check_covariance(cov, f"{w}.odom_cov")
 
-        keypoints = check_array(self.keypoints, f"{w}.keypoints", dtypes=("float32",), shape=("K", 3))
+        keypoints = check_array(self.keypoints, f"{w}.keypoints", dtypes=KEYPOINT_DTYPES, shape=("K", 3))
         k = keypoints.shape[0]
         if k > limits.MAX_KEYPOINTS:
             fail(f"{w}.keypoints", f"{k} keypoints, at most MAX_KEYPOINTS={limits.MAX_KEYPOINTS}")
         check_finite(keypoints, f"{w}.keypoints")
+        _check_quant(self.keypoint_quant, keypoints.dtype == np.int16, 6, "int16 keypoints",
+                     f"{w}.keypoint_quant", steps=slice(3, 6))
 
         descriptors = check_array(
             self.descriptors, f"{w}.descriptors", dtypes=DESCRIPTOR_DTYPES, shape=("K", "D")
@@ -210,10 +259,23 @@ class Keyframe(Message):
                 f"{w}.descriptor_scale",
                 f"must be None for {descriptors.dtype.name} descriptors (only int8 is scaled)",
             )
+        if descriptors.dtype == np.uint8:
+            if self.descriptor_codec is None:
+                fail(f"{w}.descriptor_codec", "required for uint8 descriptors (they are codes)")
+            out["descriptor_codec"] = check_token(
+                self.descriptor_codec, f"{w}.descriptor_codec", max_len=limits.MAX_ID_LEN
+            )
+        elif self.descriptor_codec is not None:
+            fail(
+                f"{w}.descriptor_codec",
+                f"must be None for {descriptors.dtype.name} descriptors (only uint8 codes name a codec)",
+            )
 
-        scores = check_array(self.scores, f"{w}.scores", dtypes=("float32",), shape=("K",))
+        scores = check_array(self.scores, f"{w}.scores", dtypes=SCORE_DTYPES, shape=("K",))
         _check_rows(scores, k, f"{w}.scores")
         check_finite(scores, f"{w}.scores")
+        _check_quant(self.score_quant, scores.dtype == np.uint8, 2, "uint8 scores", f"{w}.score_quant",
+                     steps=slice(1, 2))
 
         if self.normals is not None:
             normals = check_array(self.normals, f"{w}.normals", dtypes=("float32",), shape=("K", 3))
@@ -231,6 +293,21 @@ class Keyframe(Message):
                 )
             check_finite(key, f"{w}.global_key")
         return out
+
+
+def _check_quant(quant: object, needed: bool, length: int, what: str, where: str, *, steps: slice) -> None:
+    """The [offsets..., steps...] of an integer-coded field: required exactly when the field
+    is integer-coded; finite, with positive steps."""
+    if not needed:
+        if quant is not None:
+            fail(where, f"must be None unless the field travels as {what}")
+        return
+    if quant is None:
+        fail(where, f"required for {what}")
+    q = check_array(quant, where, dtypes=("float32",), shape=(length,))
+    check_finite(q, where)
+    if not bool(np.all(q[steps] > 0)):
+        fail(where, "steps must be > 0")
 
 
 def _check_rows(array: np.ndarray, k: int, where: str) -> None:

@@ -11,8 +11,11 @@ from __future__ import annotations
 __all__ = ["SCHEMA_VERSION", "SUPPORTED_SCHEMA_VERSIONS"]
 
 #: The version written into the "v" field of every encoded message.
-SCHEMA_VERSION: int = 1
+#: 2 (2026-12-15): Keyframe's compact form (int16 keypoints + keypoint_quant, uint8 scores +
+#: score_quant, uint8 descriptor codes + descriptor_codec); all new fields are optional.
+SCHEMA_VERSION: int = 2
 
 #: Versions this build can decode. Add an old version here only together with code that
-#: reads it.
-SUPPORTED_SCHEMA_VERSIONS: frozenset[int] = frozenset({SCHEMA_VERSION})
+#: reads it. Version 1 is version 2 without the new optional fields, so the same code reads
+#: both (recordings made before the change stay readable).
+SUPPORTED_SCHEMA_VERSIONS: frozenset[int] = frozenset({1, SCHEMA_VERSION})

@@ -57,7 +57,9 @@ def hostile_samples(rng: np.random.Generator) -> list[tuple[str, bytes, str]]:
     out += [(f"pinnet/{FLEET}/r1/keyframe/00", valid, "bad_key")] * 250  # non-canonical seq
     out += [(kkey("r1", 0), protocol.encode(example_ack("r1", 0)), "wrong_kind")] * 500
     out += [(kkey("r1", 0), tampered(keyframe(), v=99), "unsupported_version")] * 500
-    out += [(kkey("r1", 0), protocol.encode(keyframe(dim=32)), "descriptor_dim")] * 499
+    out += [(kkey("r1", 0), protocol.encode(keyframe(dim=32)), "descriptor_dim")] * 249
+    stranger = example_keyframe("r1", 0, num_keypoints=16, descriptor_dtype="compact")  # codes of no codec it holds
+    out += [(kkey("r1", 0), protocol.encode(stranger), "unknown_codec")] * 250
     order = rng.permutation(len(out))
     # First (while the inbox is empty), one payload larger than the protocol allows (32 MiB).
     out = [(kkey("r1", 0), b"\x00" * (protocol.limits.MAX_MESSAGE_BYTES + 1), "oversized")] + [out[i] for i in order]
@@ -90,7 +92,7 @@ def test_ten_thousand_hostile_messages_are_all_counted_and_the_server_keeps_serv
         # Every category shows up under its own reason; what arrived while the inbox was full
         # is counted as queue_overflow (the categories are shuffled, so each still shows up).
         for reason in ("malformed", "non_finite", "robot_mismatch", "seq_mismatch", "bad_key", "wrong_kind",
-                       "unsupported_version", "descriptor_dim", "oversized"):
+                       "unsupported_version", "descriptor_dim", "unknown_codec", "oversized"):
             assert rejected.get(reason, 0) > 0, (reason, rejected)
         if "queue_overflow" not in rejected:
             assert rejected["robot_mismatch"] == 1500 and rejected["non_finite"] == 1500

@@ -38,6 +38,8 @@ def _cases() -> list[tuple[str, Message]]:
     cases += [
         ("Keyframe-float16", examples.example_keyframe(descriptor_dtype="float16")),
         ("Keyframe-int8", examples.example_keyframe(descriptor_dtype="int8")),
+        ("Keyframe-compact", examples.example_keyframe(descriptor_dtype="compact")),
+        ("Keyframe-compact-zero-keypoints", examples.example_keyframe(num_keypoints=0, descriptor_dtype="compact")),
         ("Keyframe-no-optionals", examples.example_keyframe(with_normals=False, with_global_key=False)),
         ("Keyframe-zero-keypoints", examples.example_keyframe(num_keypoints=0)),
         ("ScanReply-empty", examples.example_scan_reply(num_points=0)),
@@ -132,6 +134,25 @@ def test_int8_descriptors_dequantise_with_their_scale() -> None:
     np.testing.assert_allclose(
         back.float_descriptors(), kf.descriptors.astype(np.float32) * kf.descriptor_scale
     )
+
+
+def test_compact_keyframe_dequantises_keypoints_and_scores_and_keeps_codes_opaque() -> None:
+    plain = examples.example_keyframe()
+    kf = examples.example_keyframe(descriptor_dtype="compact")
+    back = protocol.decode(protocol.encode(kf))
+    assert back.coded and back.descriptor_codec == "example-pq32x8e"
+    step = kf.keypoint_quant[3:]
+    assert np.all(np.abs(back.float_keypoints() - plain.keypoints) <= step / 2 + 1e-5)
+    assert np.all(np.abs(back.float_scores() - plain.scores) <= kf.score_quant[1] / 2 + 1e-6)
+    with pytest.raises(ValueError, match="codes of codec 'example-pq32x8e'"):
+        back.float_descriptors()
+
+
+def test_version_1_messages_still_decode() -> None:
+    body = msgpack.unpackb(protocol.encode(examples.example_keyframe()))
+    body["v"] = 1
+    back = protocol.decode(msgpack.packb(body))
+    np.testing.assert_array_equal(back.keypoints, examples.example_keyframe().keypoints)
 
 
 def test_map_update_mappings_are_read_only_and_sorted_by_robot() -> None:

@@ -108,7 +108,7 @@ KEYFRAME_CASES: list[tuple[str, dict[str, Any], str]] = [
     (
         "keypoints-dtype",
         {"keypoints": KF.keypoints.astype(np.float64)},
-        r"^Keyframe\.keypoints: expected dtype float32, got float64",
+        r"^Keyframe\.keypoints: expected dtype float32 or int16, got float64",
     ),
     (
         "keypoints-nan",
@@ -133,12 +133,47 @@ KEYFRAME_CASES: list[tuple[str, dict[str, Any], str]] = [
     (
         "descriptors-float64",
         {"descriptors": KF.descriptors.astype(np.float64)},
-        r"^Keyframe\.descriptors: expected dtype float32 or float16 or int8, got float64",
+        r"^Keyframe\.descriptors: expected dtype float32 or float16 or int8 or uint8, got float64",
     ),
     (
-        "descriptors-uint8",
+        "codes-without-codec",
         {"descriptors": KF.descriptors.astype(np.uint8)},
-        r"^Keyframe\.descriptors: expected dtype .* got uint8",
+        r"^Keyframe\.descriptor_codec: required for uint8 descriptors",
+    ),
+    (
+        "codec-with-values",
+        {"descriptor_codec": "pq32x8"},
+        r"^Keyframe\.descriptor_codec: must be None for float32",
+    ),
+    (
+        "codec-bad-token",
+        {"descriptors": KF.descriptors.astype(np.uint8), "descriptor_codec": "pq 32/8"},
+        r"^Keyframe\.descriptor_codec: .* has characters outside",
+    ),
+    (
+        "int16-keypoints-without-quant",
+        {"keypoints": KF.keypoints.astype(np.int16)},
+        r"^Keyframe\.keypoint_quant: required for int16 keypoints",
+    ),
+    (
+        "keypoint-quant-zero-step",
+        {"keypoints": KF.keypoints.astype(np.int16), "keypoint_quant": np.zeros(6, np.float32)},
+        r"^Keyframe\.keypoint_quant: steps must be > 0",
+    ),
+    (
+        "keypoint-quant-with-floats",
+        {"keypoint_quant": np.ones(6, np.float32)},
+        r"^Keyframe\.keypoint_quant: must be None unless",
+    ),
+    (
+        "uint8-scores-without-quant",
+        {"scores": KF.scores.astype(np.uint8)},
+        r"^Keyframe\.score_quant: required for uint8 scores",
+    ),
+    (
+        "score-quant-shape",
+        {"scores": KF.scores.astype(np.uint8), "score_quant": np.ones(3, np.float32)},
+        r"^Keyframe\.score_quant: expected shape \(2,\)",
     ),
     (
         "descriptors-f16-nan",
@@ -492,8 +527,8 @@ def _array(dtype: str, shape: list[int], data: bytes | None = None) -> dict[str,
 DECODE_CASES: list[tuple[str, Callable[[], dict[str, Any]], str]] = [
     (
         "version-newer",
-        lambda: _with(KF, v=2),
-        r"^message: unsupported schema version 2 \(this build reads \[1\]\)",
+        lambda: _with(KF, v=3),
+        r"^message: unsupported schema version 3 \(this build reads \[1, 2\]\)",
     ),
     ("version-str", lambda: _with(KF, v="1"), r"^message: unsupported schema version '1'"),
     ("version-missing", lambda: _with(KF, v=_DELETE), r"^message: missing schema version field 'v'"),

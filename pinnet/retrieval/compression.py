@@ -251,6 +251,20 @@ class KeyframeCodec:
         codec._check_state()
         return codec
 
+    @classmethod
+    def fit_descriptions(cls, config: CompressionConfig, training: "list[Description]", seed: int = 0,
+                         sample: int | None = 65_536) -> "KeyframeCodec":
+        """:meth:`fit` on the descriptors of training keyframes, each capped by saliency like a
+        stored one, at most ``sample`` of them drawn at random (faiss's k-means would
+        subsample to 256 per centroid anyway)."""
+        capped = [d.top(config.max_keypoints or len(d)) for d in training if len(d)]
+        if not capped:
+            raise ValueError("no training keyframes")
+        x = np.concatenate([d.descriptors for d in capped])
+        if sample is not None and len(x) > sample:
+            x = x[np.random.default_rng(seed).choice(len(x), sample, replace=False)]
+        return cls.fit(config, x, seed)
+
     def _set_pq(self, centroids: np.ndarray) -> None:
         faiss = _faiss()
         cfg = self.config

@@ -190,11 +190,8 @@ class DescriptorDatabase:
         capped = [d.top(cfg.compression.max_keypoints or len(d)) for d in training if len(d)]
         if not capped:
             raise ValueError("no training keyframes")
-        sample = np.concatenate([d.descriptors for d in capped])
-        if codec_sample is not None and len(sample) > codec_sample:
-            sample = sample[np.random.default_rng(seed).choice(len(sample), codec_sample, replace=False)]
-        codec = KeyframeCodec.fit(cfg.compression, sample, seed) if cfg.compression.needs_fit \
-            else KeyframeCodec(cfg.compression, dim)
+        codec = KeyframeCodec.fit_descriptions(cfg.compression, capped, seed, codec_sample) \
+            if cfg.compression.needs_fit else KeyframeCodec(cfg.compression, dim)
         k = max(len(d) for d in capped)
         desc = np.zeros((len(capped), k, dim), np.float32)
         scores = np.zeros((len(capped), k), np.float32)

@@ -1,0 +1,71 @@
+"""Fitting the fleet's wire codec (``pinnet fit-codec``): PinNet describes scans of *training*
+worlds, and the default :class:`~pinnet.retrieval.CompressionConfig` (384 keypoints, OPQ + PQ
+32 x 8 with an error byte, int16 keypoints, uint8 scores) is fitted on their descriptors.
+
+The scans: one robot per world, every ``every``-th of ``frames`` frames, styles and sensors
+cycled like ``make-pairs`` (town / campus / industrial, hdl64 / os1-64 / vlp16). The same
+scans fit the codebooks of ``bench/wire_size.py``, so the bench's default row measures the
+shipped codec. Evaluation worlds (200-299) are refused; validation worlds are allowed but the
+shipped file uses training worlds only.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pinnet.description import Describer, Description
+from pinnet.progress import progress_bar
+from pinnet.training.splits import EVALUATION_SEEDS
+
+__all__ = ["training_scans", "describe_scans", "fit_wire_codec"]
+
+_STYLES = ("town", "campus", "industrial")
+_SENSORS = ("hdl64", "os1-64", "vlp16")
+
+
+def training_scans(seeds: list[int], frames: int = 600, every: int = 3) -> list[np.ndarray]:
+    """Scans of the given worlds: one robot each, every ``every``-th of ``frames`` frames."""
+    from pinnet.simulator import SimulationConfig, World, plan_fleet, sensor_profile
+    from pinnet.simulator.lidar import LidarSimulator
+
+    if set(seeds) & set(EVALUATION_SEEDS):
+        raise ValueError(f"world seeds {sorted(set(seeds) & set(EVALUATION_SEEDS))} are evaluation worlds")
+    out = []
+    bar = progress_bar(len(seeds) * len(range(0, frames, every)), "casting scans", "scan")
+    for k, seed in enumerate(seeds):
+        style, sensor = _STYLES[k % 3], _SENSORS[k % 3]
+        world = World(seed, style)
+        poses = next(iter(plan_fleet(world, SimulationConfig(world_seed=seed, style=style, robots=1,
+                                                             frames=frames, sensor=sensor)).values()))
+        prof = sensor_profile(sensor)
+        lidar = LidarSimulator(world, prof)
+        for f in range(0, len(poses), every):
+            out.append(lidar.scan(poses[f], f / prof.rate_hz, f, np.random.default_rng([seed, 3, 0, f])))
+            bar.update(1)
+    bar.close()
+    return out
+
+
+def describe_scans(describer: Describer, scans: Sequence[np.ndarray], desc: str = "describing") -> list[Description]:
+    """Descriptions of ``scans`` (a list, or a lazy sequence such as ``open_scans``'), with a progress bar."""
+    bar = progress_bar(len(scans), desc, "scan")
+    out = []
+    for i in range(len(scans)):
+        out.append(describer.describe(scans[i]))
+        bar.update(1)
+    bar.close()
+    return out
+
+
+def fit_wire_codec(descriptions: list[Description], out: Path, provenance: dict[str, Any], seed: int = 0):
+    """Fit the default compression on ``descriptions`` and write it to ``out``; the codec."""
+    from pinnet.retrieval.codec_file import save_codec
+    from pinnet.retrieval.compression import CompressionConfig, KeyframeCodec
+
+    codec = KeyframeCodec.fit_descriptions(CompressionConfig(), descriptions, seed)
+    save_codec(codec, out, provenance)
+    return codec
