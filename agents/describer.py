@@ -15,6 +15,7 @@ normals: ~15 KB per keyframe instead of ~150 KB. The map server must hold the sa
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,7 +24,9 @@ import numpy as np
 from protocol import Keyframe
 
 __all__ = ["DEFAULT_MAX_KEYPOINTS", "DESCRIBERS", "DescriberConfig", "DescriberError", "KeyframeBuilder",
-           "dense_scan"]
+           "compact_keyframe", "dense_scan"]
+
+log = logging.getLogger(__name__)
 
 DESCRIBERS = ("pinnet", "fpfh")
 DEFAULT_MAX_KEYPOINTS = {"fpfh": 1000, "pinnet": 384}
@@ -81,6 +84,10 @@ class KeyframeBuilder:
         self.codec, self.codec_id = None, None
         if config.descriptor_dtype == "compact":
             self.codec, self.codec_id = _load_codec(config)
+            cap = self.codec.config.max_keypoints
+            if cap is not None and config.keypoint_cap() > cap:
+                log.warning("--max-keypoints %d: compact keyframes carry at most the codec's %d",
+                            config.keypoint_cap(), cap)
         if config.name == "fpfh":
             from pinnet.describers.fpfh import FPFHDescriber
 
@@ -124,19 +131,27 @@ class KeyframeBuilder:
 
     def _compact(self, robot: str, seq: int, frame_index: int, stamp: float, desc, odom_pose: np.ndarray,  # noqa: ANN001
                  odom_cov: np.ndarray) -> Keyframe:
-        enc = self.codec.encode(desc)
-        k = len(enc)
-        return Keyframe(
-            robot=robot, seq=int(seq), stamp=float(stamp), frame_index=int(frame_index),
-            odom_pose=np.ascontiguousarray(odom_pose, np.float64),
-            odom_cov=np.ascontiguousarray(odom_cov, np.float64),
-            keypoints=np.ascontiguousarray(enc.keypoints).view(np.int16).reshape(k, 3),
-            keypoint_quant=np.ascontiguousarray(enc.header[:6], np.float32),
-            scores=np.ascontiguousarray(enc.scores[:, 0]),
-            score_quant=np.ascontiguousarray(enc.header[6:8], np.float32),
-            descriptors=np.ascontiguousarray(enc.descriptors),
-            descriptor_codec=self.codec_id,
-        )
+        return compact_keyframe(self.codec.encode(desc), self.codec_id, robot=robot, seq=seq, stamp=stamp,
+                                frame_index=frame_index, odom_pose=odom_pose, odom_cov=odom_cov)
+
+
+def compact_keyframe(encoded, codec_id: str, *, robot: str, seq: int, stamp: float, frame_index: int,  # noqa: ANN001
+                     odom_pose: np.ndarray, odom_cov: np.ndarray) -> Keyframe:
+    """A protocol Keyframe in its compact form from a KeyframeCodec's EncodedDescription (int16
+    keypoints as 6 bytes a row, header [kp offset(3), kp step(3), score offset, score step],
+    uint8 scores, descriptor code bytes); ``codec_id`` names the codec that wrote the codes."""
+    k = len(encoded)
+    return Keyframe(
+        robot=robot, seq=int(seq), stamp=float(stamp), frame_index=int(frame_index),
+        odom_pose=np.ascontiguousarray(odom_pose, np.float64),
+        odom_cov=np.ascontiguousarray(odom_cov, np.float64),
+        keypoints=np.ascontiguousarray(encoded.keypoints).view(np.int16).reshape(k, 3),
+        keypoint_quant=np.ascontiguousarray(encoded.header[:6], np.float32),
+        scores=np.ascontiguousarray(encoded.scores[:, 0]),
+        score_quant=np.ascontiguousarray(encoded.header[6:8], np.float32),
+        descriptors=np.ascontiguousarray(encoded.descriptors),
+        descriptor_codec=codec_id,
+    )
 
 
 def _load_codec(config: DescriberConfig):  # noqa: ANN202

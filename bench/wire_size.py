@@ -123,6 +123,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2, help="describer threads")
     ap.add_argument("--codec", default="default", help="also measure this wire codec file (pinnet fit-codec; "
                     "'default': the packaged one when it exists, 'none': skip)")
+    ap.add_argument("--only-codec", action="store_true", help="measure only the reference and the --codec row "
+                    "(the other rows are deterministic given their fitted codebooks)")
     args = ap.parse_args()
     shipped = None
     if args.codec != "none":
@@ -131,6 +133,8 @@ def main() -> None:
             shipped, _ = load_codec(path)
         elif args.codec != "default":
             raise SystemExit(f"--codec {path}: no such file")
+    if args.only_codec and shipped is None:
+        raise SystemExit("--only-codec needs a codec file (--codec)")
     fit_seeds = parse_seeds(args.fit_seeds)
     if not set(fit_seeds) <= set(TRAIN_SEEDS):
         raise SystemExit(f"--fit-seeds must be training worlds ({min(TRAIN_SEEDS)}-{max(TRAIN_SEEDS)})")
@@ -157,6 +161,8 @@ def main() -> None:
         res_dir.mkdir(parents=True, exist_ok=True)
         files, names, rows = [], [], []
         table = dict(settings())
+        if args.only_codec:
+            table = dict(list(table.items())[:1])   # the reference, for the difference
         if shipped is not None:
             table[f"shipped wire codec {codec_id(shipped)}"] = shipped.config
         for label, comp in table.items():

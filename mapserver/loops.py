@@ -2,8 +2,8 @@
 verification, wired for a fleet of robots.
 
     closer = LoopCloser(LoopConfig.for_describer("fpfh"))
-    for cand in closer.add_keyframe("a", seq, Description(kf.keypoints, kf.float_descriptors(),
-                                                          kf.scores, kf.normals)):
+    desc = WireCodecs().description(kf, closer.config.dim)    # mapserver.wire_codecs: any keyframe form
+    for cand in closer.add_keyframe("a", seq, desc):
         result = closer.verify(cand, dense_a, dense_b)     # ScanReply.points of both keyframes
         if result.accepted:
             graph.add_loop(cand.robot_a, cand.seq_a, cand.robot_b, cand.seq_b,

@@ -774,17 +774,15 @@ class MapServer:
             self._reject(key, reject_reason(exc), str(exc), data)
             return None
         assert isinstance(msg, Keyframe)
-        if msg.coded:
-            from mapserver.wire_codecs import UnknownCodec
+        from mapserver.wire_codecs import DescriptorMismatch, UnknownCodec
 
-            try:
-                self.codecs.codec(msg.descriptor_codec, self.loop_config.dim)  # type: ignore[arg-type]
-            except UnknownCodec as exc:
-                self._reject(key, "unknown_codec", str(exc), data)
-                return None
-        elif msg.descriptor_dim != self.loop_config.dim:
-            self._reject(key, "descriptor_dim", f"descriptor dimension {msg.descriptor_dim}, this server "
-                         f"expects {self.loop_config.dim} (--describer-dim)", data)
+        try:
+            self.codecs.check(msg, self.loop_config.dim)
+        except UnknownCodec as exc:
+            self._reject(key, "unknown_codec", str(exc), data)
+            return None
+        except DescriptorMismatch as exc:
+            self._reject(key, "descriptor_dim", f"{exc} (--describer, --describer-dim)", data)
             return None
         r = self._robot(msg.robot)
         r.last_seen = now
@@ -1398,9 +1396,11 @@ class MapServer:
                         kf = protocol.decode(msg.data, expected_kind="Keyframe")
                         assert isinstance(kf, Keyframe)
                         protocol.check_message_key(protocol.keyframe_key(self.config.fleet, robot, kf.seq), kf)
-                        if kf.descriptor_dim != self.loop_config.dim:
-                            raise ValueError(f"--merge-log {path}: descriptor dimension {kf.descriptor_dim}, this "
-                                             f"server expects {self.loop_config.dim} (use the same --describer)")
+                        try:
+                            self.codecs.check(kf, self.loop_config.dim)
+                        except ValueError as exc:
+                            raise ValueError(f"--merge-log {path}: {exc} (use the same --describer, and --codec "
+                                             "for compact keyframes)") from None
                         r = self._robot(robot)
                         r.last_seen = msg.log_time / 1e9
                         if self._admit(r, kf) in ("ready", "held"):
@@ -1447,6 +1447,11 @@ class MapServer:
                 kf = protocol.decode(msg.data, expected_kind="Keyframe")
                 assert isinstance(kf, Keyframe)
                 protocol.check_message_key(protocol.keyframe_key(self.config.fleet, robot, kf.seq), kf)
+                try:   # the log only holds keyframes this session could read: resume needs the same codecs
+                    self.codecs.check(kf, self.loop_config.dim)
+                except ValueError as exc:
+                    raise _ResumeMismatch(f"--resume: keyframe ({robot}, {kf.seq}): {exc} (resume with the "
+                                          "session's --describer and --codec)") from None
                 r = self._robot(robot)
                 r.last_seen = msg.log_time / 1e9
                 if self._admit(r, kf) in ("ready", "held"):

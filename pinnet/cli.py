@@ -149,17 +149,17 @@ def fit_codec(
     server share for compact keyframes (~15 KB instead of ~150 KB with fp16 PinNet
     descriptors), on PinNet descriptions of scans of training worlds."""
     import hashlib
+    import os
 
     from pinnet.batch.describers import make_describer
     from pinnet.model import DEFAULT_WEIGHTS
+    from pinnet.retrieval.codec_file import codec_id
     from pinnet.training.codec import describe_scans, fit_wire_codec, training_scans
     from pinnet.training.splits import TRAIN_SEEDS, parse_seeds
 
     seeds = parse_seeds(fit_seeds)
     if not set(seeds) <= set(TRAIN_SEEDS):
         raise typer.BadParameter(f"--fit-seeds must be training worlds ({TRAIN_SEEDS.start}-{TRAIN_SEEDS.stop - 1})")
-    import os
-
     weights_path = Path(weights or os.environ.get("PINNET_WEIGHTS") or DEFAULT_WEIGHTS)
     try:
         describer = make_describer("pinnet", None if weights is None else str(weights), threads)
@@ -169,8 +169,6 @@ def fit_codec(
     provenance = {"weights_sha256": hashlib.sha256(weights_path.read_bytes()).hexdigest(), "fit_seeds": seeds,
                   "frames": frames, "every": every, "descriptions": len(descs)}
     codec = fit_wire_codec(descs, out, provenance)
-    from pinnet.retrieval.codec_file import codec_id
-
     print(f"wrote {out}: codec {codec_id(codec)} fitted on {len(descs)} descriptions of worlds {fit_seeds}")
 
 

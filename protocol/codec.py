@@ -1,9 +1,11 @@
 """msgpack encoding of messages: ``encode(msg) -> bytes``, ``decode(data) -> Message``.
 
-Wire form: one msgpack map ``{"v": SCHEMA_VERSION, "kind": "<class name>", <field>: ...}``.
+Wire form: one msgpack map ``{"v": <version>, "kind": "<class name>", <field>: ...}``, where the
+version is the oldest that can carry the message (``Message.wire_version``: a keyframe without
+schema-2 fields is written as version 1, so older builds still read it).
 Arrays travel as protocol.arrays maps, per-robot fields as maps keyed by robot id, a
 missing or nil optional field means None. Unknown fields are refused: adding a field is a
-schema change and bumps the version.
+schema change and bumps the version; a field newer than the message's version is refused too.
 
 decode() is meant for bytes straight off the network: whatever they hold, it either
 returns a fully validated message or raises ProtocolError, never anything else.
@@ -21,7 +23,7 @@ from . import limits
 from .arrays import decode_array, encode_array
 from .errors import ProtocolError
 from .messages import MESSAGE_TYPES, KeyframePoses, Message, Wire
-from .version import SCHEMA_VERSION, SUPPORTED_SCHEMA_VERSIONS
+from .version import SUPPORTED_SCHEMA_VERSIONS
 
 __all__ = ["ExpectedKind", "encode", "decode"]
 
@@ -82,7 +84,7 @@ def encode(msg: Message) -> bytes:
             f"{kind}: arrays alone hold {array_bytes} bytes, more than "
             f"MAX_MESSAGE_BYTES={limits.MAX_MESSAGE_BYTES}"
         )
-    body: dict[str, Any] = {"v": SCHEMA_VERSION, "kind": kind}
+    body: dict[str, Any] = {"v": msg.wire_version, "kind": kind}
     for f in dataclasses.fields(msg):  # type: ignore[arg-type]
         value = getattr(msg, f.name)
         if value is not None:  # optional fields: absent means None
@@ -239,6 +241,8 @@ def _decode(data: object, expected: frozenset[str] | None) -> Message:
             if not optional:
                 raise ProtocolError(f"{kind}.{name}: missing")
             continue
+        if f.metadata.get("since", 1) > version:
+            raise ProtocolError(f"{kind}.{name}: needs schema version {f.metadata['since']}, the message says {version}")
         values[name] = _decode_value(f.metadata["wire"], body[name], f"{kind}.{name}")
     return cls(**values)  # the constructor runs the full validation
 

@@ -112,9 +112,9 @@ def _compact(kf: Keyframe, seed: int) -> Keyframe:
     kp, sc = kf.keypoints, kf.scores
     lo, hi = (kp.min(0), kp.max(0)) if len(kp) else (np.zeros(3, np.float32), np.zeros(3, np.float32))
     offset = ((lo + hi) / 2).astype(np.float32)
-    step = np.maximum((hi - lo) / 2 / 32767, 1e-6).astype(np.float32)
+    step = np.maximum((hi - lo) / 2 / 32767, 1e-9).astype(np.float32)   # the floors of pinnet's codec
     s_lo = float(sc.min()) if len(sc) else 0.0
-    s_step = max((float(sc.max()) - s_lo) / 255, 1e-6) if len(sc) else 1.0
+    s_step = max((float(sc.max()) - s_lo) / 255, 1e-12) if len(sc) else 1e-12
     codes = np.random.default_rng(seed + 1).integers(0, 256, size=(len(kp), 33)).astype(np.uint8)
     return dataclasses.replace(
         kf,

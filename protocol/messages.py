@@ -101,8 +101,9 @@ def _wire(kind: Wire) -> dict[str, Wire]:
     return {"wire": kind}
 
 
-def _optional(kind: Wire) -> Any:
-    return field(default=None, metadata={"wire": kind})
+def _optional(kind: Wire, since: int = 1) -> Any:
+    """An optional field; ``since``: the schema version that introduced it (see ``wire_version``)."""
+    return field(default=None, metadata={"wire": kind, "since": since})
 
 
 class Message:
@@ -123,6 +124,17 @@ class Message:
     def validate(self) -> None:
         """Raise ProtocolError if any rule is broken (e.g. an array was edited in place)."""
         self._checked()
+
+    @property
+    def wire_version(self) -> int:
+        """The oldest schema version that can carry this message: the newest ``since`` among
+        the fields it sets. Encoding writes it, so a message without the newer fields stays
+        readable by builds that predate them (rolling upgrades of a fleet)."""
+        return max(
+            (f.metadata.get("since", 1) for f in dataclasses.fields(self)  # type: ignore[arg-type]
+             if getattr(self, f.name) is not None),
+            default=1,
+        )
 
     def __repr__(self) -> str:
         return _summary(self)
@@ -165,11 +177,11 @@ class Keyframe(Message):
     #: int8 descriptors mean descriptors * descriptor_scale; required for int8, else None.
     descriptor_scale: float | None = _optional(Wire.FLOAT)
     #: uint8 descriptors are codes of this codec (its id, a token); required for uint8, else None.
-    descriptor_codec: str | None = _optional(Wire.STR)
+    descriptor_codec: str | None = _optional(Wire.STR, since=2)
     #: int16 keypoints mean offset + keypoints * step, as [offset x, y, z, step x, y, z] (6,).
-    keypoint_quant: NDArray[np.float32] | None = _optional(Wire.ARRAY)
+    keypoint_quant: NDArray[np.float32] | None = _optional(Wire.ARRAY, since=2)
     #: uint8 scores mean offset + scores * step, as [offset, step] (2,).
-    score_quant: NDArray[np.float32] | None = _optional(Wire.ARRAY)
+    score_quant: NDArray[np.float32] | None = _optional(Wire.ARRAY, since=2)
 
     @property
     def num_keypoints(self) -> int:
@@ -200,6 +212,11 @@ class Keyframe(Message):
 
     @property
     def descriptor_dim(self) -> int:
+        """D of descriptor values; for codes (``coded``) the dimension is the codec's, so this
+        raises rather than return the code width."""
+        if self.coded:
+            raise ValueError(f"Keyframe descriptors are codes of codec {self.descriptor_codec!r}: their "
+                             "dimension is the codec's")
         return int(self.descriptors.shape[1])
 
     def float_descriptors(self) -> NDArray[np.float32]:
@@ -235,7 +252,7 @@ class Keyframe(Message):
             fail(f"{w}.keypoints", f"{k} keypoints, at most MAX_KEYPOINTS={limits.MAX_KEYPOINTS}")
         check_finite(keypoints, f"{w}.keypoints")
         _check_quant(self.keypoint_quant, keypoints.dtype == np.int16, 6, "int16 keypoints",
-                     f"{w}.keypoint_quant", steps=slice(3, 6))
+                     f"{w}.keypoint_quant", steps=slice(3, 6), code_range=32768)
 
         descriptors = check_array(
             self.descriptors, f"{w}.descriptors", dtypes=DESCRIPTOR_DTYPES, shape=("K", "D")
@@ -275,7 +292,7 @@ class Keyframe(Message):
         _check_rows(scores, k, f"{w}.scores")
         check_finite(scores, f"{w}.scores")
         _check_quant(self.score_quant, scores.dtype == np.uint8, 2, "uint8 scores", f"{w}.score_quant",
-                     steps=slice(1, 2))
+                     steps=slice(1, 2), code_range=255)
 
         if self.normals is not None:
             normals = check_array(self.normals, f"{w}.normals", dtypes=("float32",), shape=("K", 3))
@@ -295,7 +312,8 @@ class Keyframe(Message):
         return out
 
 
-def _check_quant(quant: object, needed: bool, length: int, what: str, where: str, *, steps: slice) -> None:
+def _check_quant(quant: object, needed: bool, length: int, what: str, where: str, *, steps: slice,
+                 code_range: int) -> None:
     """The [offsets..., steps...] of an integer-coded field: required exactly when the field
     is integer-coded; finite, with positive steps."""
     if not needed:
@@ -308,6 +326,11 @@ def _check_quant(quant: object, needed: bool, length: int, what: str, where: str
     check_finite(q, where)
     if not bool(np.all(q[steps] > 0)):
         fail(where, "steps must be > 0")
+    # Every integer code must de-quantise to a finite float32 (a huge step would make inf).
+    offsets = np.delete(q, np.arange(length)[steps]).astype(np.float64)
+    reach = np.abs(offsets) + np.float64(code_range) * q[steps].astype(np.float64)
+    if not bool(np.all(reach < np.finfo(np.float32).max)):
+        fail(where, "offset + code range x step overflows float32")
 
 
 def _check_rows(array: np.ndarray, k: int, where: str) -> None:

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 __all__ = ["SCHEMA_VERSION", "SUPPORTED_SCHEMA_VERSIONS"]
 
-#: The version written into the "v" field of every encoded message.
+#: The newest schema version. A message is written with the oldest version that can carry it
+#: (``Message.wire_version``), so only messages using newer fields need a newer reader.
 #: 2 (2026-12-15): Keyframe's compact form (int16 keypoints + keypoint_quant, uint8 scores +
 #: score_quant, uint8 descriptor codes + descriptor_codec); all new fields are optional.
 SCHEMA_VERSION: int = 2

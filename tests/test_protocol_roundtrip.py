@@ -65,7 +65,9 @@ def test_every_message_round_trips_with_values_and_dtypes(msg: Message) -> None:
 @pytest.mark.parametrize("msg", [m for _, m in CASES], ids=[name for name, _ in CASES])
 def test_wire_form_is_a_versioned_map_with_kind(msg: Message) -> None:
     body = msgpack.unpackb(protocol.encode(msg))
-    assert body["v"] == protocol.SCHEMA_VERSION == msg.schema_version
+    # The oldest version that can carry it: only compact keyframes need schema 2.
+    assert body["v"] == msg.wire_version == (2 if getattr(msg, "keypoint_quant", None) is not None else 1)
+    assert msg.wire_version <= protocol.SCHEMA_VERSION == msg.schema_version
     assert body["kind"] == type(msg).__name__ == msg.kind
 
 
@@ -148,11 +150,16 @@ def test_compact_keyframe_dequantises_keypoints_and_scores_and_keeps_codes_opaqu
         back.float_descriptors()
 
 
-def test_version_1_messages_still_decode() -> None:
-    body = msgpack.unpackb(protocol.encode(examples.example_keyframe()))
+def test_plain_messages_stay_readable_by_version_1_builds_and_compact_fields_need_version_2() -> None:
+    # A fleet upgrades one machine at a time: a build that reads only version 1 must still
+    # read plain keyframes and acks from a new one.
+    assert msgpack.unpackb(protocol.encode(examples.example_keyframe()))["v"] == 1
+    assert msgpack.unpackb(protocol.encode(examples.example_ack()))["v"] == 1
+    body = msgpack.unpackb(protocol.encode(examples.example_keyframe(descriptor_dtype="compact")))
+    assert body["v"] == 2
     body["v"] = 1
-    back = protocol.decode(msgpack.packb(body))
-    np.testing.assert_array_equal(back.keypoints, examples.example_keyframe().keypoints)
+    with pytest.raises(protocol.ProtocolError, match=r"Keyframe\.descriptor_codec: needs schema version 2"):
+        protocol.decode(msgpack.packb(body))
 
 
 def test_map_update_mappings_are_read_only_and_sorted_by_robot() -> None:

@@ -166,6 +166,12 @@ KEYFRAME_CASES: list[tuple[str, dict[str, Any], str]] = [
         r"^Keyframe\.keypoint_quant: must be None unless",
     ),
     (
+        "keypoint-quant-overflows",
+        {"keypoints": KF.keypoints.astype(np.int16),
+         "keypoint_quant": np.array([0, 0, 0, 1e36, 1, 1], np.float32)},
+        r"^Keyframe\.keypoint_quant: offset \+ code range x step overflows float32",
+    ),
+    (
         "uint8-scores-without-quant",
         {"scores": KF.scores.astype(np.uint8)},
         r"^Keyframe\.score_quant: required for uint8 scores",

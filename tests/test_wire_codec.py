@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import protocol
+from protocol import examples
 from mapserver.wire_codecs import UnknownCodec, WireCodecs
 from pinnet.description import Description
 from pinnet.retrieval.codec_file import CodecFileError, codec_id, load_codec, save_codec
@@ -80,13 +81,10 @@ def test_damaged_or_foreign_codec_files_are_refused_by_name(small_codec, tmp_pat
 
 
 def compact_keyframe(codec, description, robot="r1", seq=0, codec_name=None):
-    enc = codec.encode(description)
-    k = len(enc)
-    return protocol.Keyframe(
-        robot=robot, seq=seq, stamp=1.0 + seq, frame_index=seq, odom_pose=np.eye(4), odom_cov=np.eye(6) * 1e-3,
-        keypoints=np.ascontiguousarray(enc.keypoints).view(np.int16).reshape(k, 3),
-        keypoint_quant=enc.header[:6].copy(), scores=enc.scores[:, 0].copy(), score_quant=enc.header[6:8].copy(),
-        descriptors=enc.descriptors, descriptor_codec=codec_name or codec_id(codec))
+    from agents.describer import compact_keyframe as build
+
+    return build(codec.encode(description), codec_name or codec_id(codec), robot=robot, seq=seq, stamp=1.0 + seq,
+                 frame_index=seq, odom_pose=np.eye(4), odom_cov=np.eye(6) * 1e-3)
 
 
 def test_server_side_decoding_gives_the_codecs_reconstructions(small_codec):
@@ -97,8 +95,11 @@ def test_server_side_decoding_gives_the_codecs_reconstructions(small_codec):
     capped = codec.cap(d)
     assert len(got) == 384
     assert np.abs(got.keypoints - capped.keypoints).max() < 0.002          # int16 over 120 m: ~1 mm
-    np.testing.assert_allclose(got.descriptors.astype(np.float32),
-                               codec.decode_descriptors(codec.encode_descriptors(capped.descriptors)), atol=2e-3)
+    # exactly the codec's own decoding (the protocol de-quantises keypoints and scores itself)
+    ref = codec.decode(codec.encode(d))
+    np.testing.assert_array_equal(got.keypoints, ref.keypoints)
+    np.testing.assert_array_equal(got.scores, ref.scores)
+    np.testing.assert_array_equal(got.descriptors, ref.descriptors.astype(np.float16))
     with pytest.raises(UnknownCodec, match="not one this server holds"):
         WireCodecs([], packaged=False).description(kf, 256)
     with pytest.raises(UnknownCodec, match="codes 256-d descriptors, this server expects 33"):
@@ -154,6 +155,19 @@ def test_live_server_admits_compact_keyframes_and_refuses_unknown_codecs(small_c
         assert server.status()["robots"]["r1"]["keyframes"] == 2
     finally:
         robot.close()
+
+
+def test_a_keyframe_without_keypoints_still_travels_compact(small_codec):
+    codec, path = small_codec
+    empty = Description(np.zeros((0, 3), np.float32), np.zeros((0, 256), np.float32), np.zeros(0, np.float32))
+    kf = protocol.decode(protocol.encode(compact_keyframe(codec, empty)))
+    assert kf.num_keypoints == 0 and len(WireCodecs([path], packaged=False).description(kf, 256)) == 0
+
+
+def test_int8_keyframes_reach_the_loop_closer_de_scaled():
+    kf = examples.example_keyframe(descriptor_dtype="int8", descriptor_dim=33)
+    got = WireCodecs([], packaged=False).description(kf, 33)
+    np.testing.assert_allclose(got.descriptors, kf.float_descriptors())
 
 
 def test_fit_codec_refuses_evaluation_worlds_and_compact_needs_pinnet(tmp_path):

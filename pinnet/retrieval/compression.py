@@ -174,7 +174,8 @@ class EncodedDescription:
 def _bytes(a: np.ndarray) -> np.ndarray:
     """(n, ...) array -> (n, bytes per row) uint8 view."""
     a = np.ascontiguousarray(a)
-    return a.view(np.uint8).reshape(len(a), -1)
+    # explicit row width: reshape(n, -1) is ambiguous (and refused) for n = 0
+    return a.view(np.uint8).reshape(a.shape[0], a.itemsize * int(np.prod(a.shape[1:])))
 
 
 class KeyframeCodec:
@@ -401,7 +402,8 @@ class KeyframeCodec:
         if self.config.corrects_error:
             err2 = ((c[:, -1].astype(np.float32) / _ERR_LEVELS) ** 2).reshape(lead)
             c = np.ascontiguousarray(c[:, :-1])
-        return np.ascontiguousarray(self._dequantise(c), np.float32).reshape(*lead, -1), err2
+        y = np.ascontiguousarray(self._dequantise(c), np.float32)
+        return y.reshape(*lead, self.config.coded_dim(self.dim)), err2
 
     def unproject(self, y: np.ndarray) -> np.ndarray:
         """Coded space (..., d') -> descriptor space (..., D); affine, so it commutes with means."""

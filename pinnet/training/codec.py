@@ -13,13 +13,16 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from pinnet.description import Describer, Description
 from pinnet.progress import progress_bar
 from pinnet.training.splits import EVALUATION_SEEDS
+
+if TYPE_CHECKING:
+    from pinnet.retrieval.compression import KeyframeCodec
 
 __all__ = ["training_scans", "describe_scans", "fit_wire_codec"]
 
@@ -61,7 +64,8 @@ def describe_scans(describer: Describer, scans: Sequence[np.ndarray], desc: str 
     return out
 
 
-def fit_wire_codec(descriptions: list[Description], out: Path, provenance: dict[str, Any], seed: int = 0):
+def fit_wire_codec(descriptions: list[Description], out: Path, provenance: dict[str, Any],
+                   seed: int = 0) -> "KeyframeCodec":
     """Fit the default compression on ``descriptions`` and write it to ``out``; the codec."""
     from pinnet.retrieval.codec_file import save_codec
     from pinnet.retrieval.compression import CompressionConfig, KeyframeCodec
