@@ -28,11 +28,12 @@ $(STAMP): pyproject.toml | system-deps
 	@touch $(STAMP)
 
 # Simulate a 3-robot world (an unseen seed), then replay it as a fleet: one map server and
-# three agents over Zenoh on loopback, from scans alone; prints merged / loops / ATE / bytes.
+# three agents over Zenoh on loopback, from scans alone, with the shipped PinNet weights and
+# compact keyframes; prints merged / loops / ATE / bytes.
 demo: $(STAMP)
 	$(VENV)/bin/pinnet demo --out $(DEMO_OUT)/world
 	$(VENV)/bin/pinnet-replay --sequences $(DEMO_OUT)/world/robot0 $(DEMO_OUT)/world/robot1 \
-	  $(DEMO_OUT)/world/robot2 --out $(DEMO_OUT)/replay --evaluate
+	  $(DEMO_OUT)/world/robot2 --describer pinnet --out $(DEMO_OUT)/replay --evaluate
 
 test: $(STAMP)
 	$(PY) -m pytest -q

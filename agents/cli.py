@@ -74,13 +74,13 @@ def run(
                                                                 "the packaged one)."),
     max_keypoints: int | None = typer.Option(None, "--max-keypoints", min=1,
                                              help="Keypoints per keyframe, by saliency (default 1000 fpfh, 384 pinnet)."),
-    float32_descriptors: bool = typer.Option(False, "--float32-descriptors",
-                                             help="Send float32 descriptors (default float16)."),
-    compact: bool = typer.Option(False, "--compact", help="pinnet only: send compact keyframes (~15 KB: int16 "
-                                 "keypoints, uint8 scores, descriptor codes of the shared wire codec) instead "
-                                 "of float16 descriptors (~150 KB). The map server needs the same codec."),
-    codec: Path | None = typer.Option(None, "--codec", help="Wire codec for --compact (default: $PINNET_CODEC or "
-                                                            "the packaged pinnet-cpu.codec.npz)."),
+    float32_descriptors: bool = typer.Option(False, "--float32-descriptors", help="Same as --wire float32."),
+    wire: str = typer.Option("auto", "--wire", help="Keyframe form on the wire: auto (compact for pinnet when the "
+                             "wire codec was fitted for its weights, else float16), float16, float32, or compact "
+                             "(pinnet: int16 keypoints, uint8 scores, descriptor codes of the shared codec, ~15 KB "
+                             "instead of ~190 KB; the map server needs the same codec)."),
+    codec: Path | None = typer.Option(None, "--codec", help="Wire codec for compact keyframes (default: "
+                                                            "$PINNET_CODEC or the packaged pinnet-cpu.codec.npz)."),
     rate: str = typer.Option("1.0", "--rate", help="Playback speed relative to the scans' stamps, or 'max'."),
     outbox: Path | None = typer.Option(None, "--outbox", help="Outbox folder (default "
                                                               "~/.local/state/pinnet-agent/<fleet>/<robot>). "
@@ -103,9 +103,12 @@ def run(
     descriptors -> published over Zenoh, kept in an on-disk outbox until the map server
     acknowledges them; serves dense scans on request and reports its pose in the shared map."""
     rate_value = _parse_rate(rate)
-    if compact and float32_descriptors:
-        raise typer.BadParameter("--compact sends descriptor codes; it cannot be combined with --float32-descriptors",
-                                 param_hint="--compact")
+    if wire not in ("auto", "float16", "float32", "compact"):
+        raise typer.BadParameter(f"--wire must be auto, float16, float32 or compact, got {wire!r}", param_hint="--wire")
+    if float32_descriptors:   # the older spelling of --wire float32
+        if wire not in ("auto", "float32"):
+            raise typer.BadParameter(f"--float32-descriptors contradicts --wire {wire}", param_hint="--wire")
+        wire = "float32"
     frame_range = _parse_frames(frames)
     if not connect and not listen and not multicast_scouting:
         raise typer.BadParameter("give the map server's endpoint, e.g. --connect tcp/127.0.0.1:7447 "
@@ -127,9 +130,7 @@ def run(
         zenoh=ZenohConfig(tuple(connect), tuple(listen), mode or (None if zenoh_file else "peer"), multicast_scouting,
                           user, password, file=zenoh_file),
         odometry_file=odometry,
-        describer=DescriberConfig(describer, max_keypoints,
-                                  "compact" if compact else "float32" if float32_descriptors else "float16",
-                                  weights, codec),
+        describer=DescriberConfig(describer, max_keypoints, wire, weights, codec),
         rate=rate_value, outbox=outbox, frames=frame_range, trajectory_out=trajectory_out,
         exit_after_idle=exit_after_idle, progress=not quiet,
         keyframes=KeyframeConfig(keyframe_distance, keyframe_rotation),

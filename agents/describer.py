@@ -5,7 +5,9 @@ Both describers see the raw scan; the dense scan that the map server may ask for
 same scan after the describer's own range crop, voxelised at GicpConfig().voxel (0.4 m,
 what the server's GICP uses) with small-gicp's voxel grid, float32 in the lidar frame.
 Keypoints are capped by saliency (`max_keypoints`: 1000 for fpfh, 384 for pinnet by
-default); descriptors travel as float16 unless `descriptor_dtype` says float32 or "compact".
+default). Wire form (`descriptor_dtype`): "auto" (the default) sends compact keyframes for
+pinnet when the wire codec was fitted for the weights in use, float16 descriptors otherwise;
+"float16", "float32" and "compact" force one.
 
 Compact keyframes (pinnet only): the shared wire codec (``pinnet fit-codec``, shipped beside
 the weights) caps the keypoints at its own 384 and sends int16 keypoints, uint8 scores and
@@ -16,7 +18,7 @@ normals: ~15 KB per keyframe instead of ~150 KB. The map server must hold the sa
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +31,7 @@ __all__ = ["DEFAULT_MAX_KEYPOINTS", "DESCRIBERS", "DescriberConfig", "DescriberE
 log = logging.getLogger(__name__)
 
 DESCRIBERS = ("pinnet", "fpfh")
+WIRE_FORMS = ("auto", "float16", "float32", "compact")
 DEFAULT_MAX_KEYPOINTS = {"fpfh": 1000, "pinnet": 384}
 
 
@@ -42,7 +45,9 @@ class DescriberConfig:
     # measured with it; PinNet is one flag on both sides (--describer pinnet).
     name: str = "fpfh"
     max_keypoints: int | None = None     # None: DEFAULT_MAX_KEYPOINTS[name]
-    descriptor_dtype: str = "float16"    # or "float32", or "compact" (pinnet: the wire codec's codes)
+    #: "auto": compact for pinnet when the wire codec was fitted for the weights in use, else
+    #: float16; or "float16", "float32", "compact" (pinnet: the wire codec's codes).
+    descriptor_dtype: str = "auto"
     weights: Path | None = None          # pinnet only; None: PINNET_WEIGHTS or the packaged file
     codec: Path | None = None            # compact only; None: PINNET_CODEC or the packaged file
     dense_voxel: float | None = None     # None: pinnet.registration.GicpConfig().voxel
@@ -77,11 +82,13 @@ class KeyframeBuilder:
     def __init__(self, config: DescriberConfig = DescriberConfig()) -> None:
         if config.name not in DESCRIBERS:
             raise DescriberError(f"unknown describer {config.name!r}; choose {' or '.join(DESCRIBERS)}")
-        if config.descriptor_dtype not in ("float16", "float32", "compact"):
-            raise DescriberError(f"descriptor dtype must be float16, float32 or compact, got "
+        if config.descriptor_dtype not in WIRE_FORMS:
+            raise DescriberError(f"descriptor dtype must be one of {', '.join(WIRE_FORMS)}, got "
                                  f"{config.descriptor_dtype!r}")
-        self.config = config
         self.codec, self.codec_id = None, None
+        if config.descriptor_dtype == "auto":
+            config = replace(config, descriptor_dtype=_auto_wire(config))
+        self.config = config
         if config.descriptor_dtype == "compact":
             self.codec, self.codec_id = _load_codec(config)
             cap = self.codec.config.max_keypoints
@@ -152,6 +159,30 @@ def compact_keyframe(encoded, codec_id: str, *, robot: str, seq: int, stamp: flo
         descriptors=np.ascontiguousarray(encoded.descriptors),
         descriptor_codec=codec_id,
     )
+
+
+def _auto_wire(config: DescriberConfig) -> str:
+    """compact when the codec (``--codec`` or the packaged one) was fitted for the PinNet
+    weights in use, float16 otherwise (FPFH, other weights, no codec file). Measured on the
+    demo world: the same loops, merges and ATE as float16 at 1/13 of the bytes (BENCHMARKS.md)."""
+    if config.name != "pinnet":
+        return "float16"
+    import hashlib
+    import os
+
+    from pinnet.model import DEFAULT_WEIGHTS
+    from pinnet.retrieval.codec_file import CodecFileError, default_codec_path, load_codec
+
+    weights = Path(config.weights or os.environ.get("PINNET_WEIGHTS") or DEFAULT_WEIGHTS)
+    try:
+        _, meta = load_codec(Path(config.codec) if config.codec is not None else default_codec_path())
+        fitted_for = meta.get("provenance", {}).get("weights_sha256")
+        ok = weights.is_file() and fitted_for == hashlib.sha256(weights.read_bytes()).hexdigest()
+    except (FileNotFoundError, CodecFileError):
+        ok = False
+    if not ok:
+        log.info("pinnet keyframes travel as float16: no wire codec fitted for %s (pinnet fit-codec)", weights)
+    return "compact" if ok else "float16"
 
 
 def _load_codec(config: DescriberConfig):  # noqa: ANN202

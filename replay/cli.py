@@ -33,8 +33,8 @@ def replay(
     odometry: str | None = typer.Option(None, "--odometry", help="Use each sequence's file NAME as that robot's "
                                                                  "odometry instead of KISS-ICP."),
     describer: str = typer.Option("fpfh", "--describer", help="pinnet or fpfh."),
-    compact: bool = typer.Option(False, "--compact", help="pinnet: agents send compact keyframes (~15 KB, "
-                                                          "the packaged wire codec) instead of float16 ones."),
+    wire: str = typer.Option("auto", "--wire", help="Keyframe form every agent sends (pinnet-agent --wire): auto, "
+                                                    "float16, float32 or compact."),
     frames: str | None = typer.Option(None, "--frames", help="Replay frames A:B of every sequence."),
     keyframe_distance: float = typer.Option(3.0, "--keyframe-distance", min=0.1,
                                             help="Keyframe spacing (m) given to every agent."),
@@ -60,7 +60,7 @@ def replay(
                            merge_mcaps=tuple(mcap[1:]), session=session, rate=rate, odometry=odometry,
                            describer=describer, frames=frames, keyframe_distance=keyframe_distance,
                            evaluate=evaluate, fleet=fleet, timeout_s=timeout,
-                           agent_args=("--compact",) if compact else ())
+                           agent_args=("--wire", wire))
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
     try:

@@ -196,7 +196,7 @@ def _write_outputs(cfg: ReplayConfig, snap, status: dict, codes: dict, settled: 
         "latency": _latency(snap),
         "rejected_messages": status.get("rejected_messages", {}),
         "settled": settled, "exit_codes": codes, "wall_s": round(wall_s, 1),
-        "config": {"describer": cfg.describer, "rate": cfg.rate, "keyframe_distance_m": cfg.keyframe_distance,
+        "config": {"describer": cfg.describer, "agent_args": list(cfg.agent_args), "rate": cfg.rate, "keyframe_distance_m": cfg.keyframe_distance,
                    "odometry": cfg.odometry or "kiss-icp",
                    "sequences": [str(s) for s in cfg.sequences], "mcap": str(cfg.mcap) if cfg.mcap else None,
                    "merge_mcaps": [str(m) for m in cfg.merge_mcaps], "session": cfg.session},

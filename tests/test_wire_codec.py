@@ -182,3 +182,19 @@ def test_fit_codec_refuses_evaluation_worlds_and_compact_needs_pinnet(tmp_path):
         KeyframeBuilder(DescriberConfig("fpfh", descriptor_dtype="compact"))
     with pytest.raises(DescriberError, match="no codec file"):
         KeyframeBuilder(DescriberConfig("pinnet", descriptor_dtype="compact", codec=tmp_path / "missing.npz"))
+
+
+def test_auto_wire_is_compact_only_for_the_weights_the_codec_was_fitted_for(small_codec, tmp_path):
+    import shutil
+
+    from agents.describer import DescriberConfig, KeyframeBuilder
+    from pinnet.model import DEFAULT_WEIGHTS
+
+    assert KeyframeBuilder(DescriberConfig("pinnet")).config.descriptor_dtype == "compact"   # the packaged pair
+    assert KeyframeBuilder(DescriberConfig("fpfh")).config.descriptor_dtype == "float16"
+    # Other weights (a byte-identical copy is the same weights) with a codec fitted for nothing in particular:
+    _, path = small_codec
+    copy = tmp_path / "w.pt"
+    shutil.copy(DEFAULT_WEIGHTS, copy)
+    assert KeyframeBuilder(DescriberConfig("pinnet", weights=copy)).config.descriptor_dtype == "compact"
+    assert KeyframeBuilder(DescriberConfig("pinnet", codec=path)).config.descriptor_dtype == "float16"
