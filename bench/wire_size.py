@@ -168,7 +168,9 @@ def main() -> None:
         for label, comp in table.items():
             cfg = database_config(comp)
             db = DescriptorDatabase.fitted(256, fit, cfg)
-            if label.startswith("shipped wire codec"):   # the fleet's file, same key model as the rows above
+            # the fleet's file with the same key model as the rows above (the codec fitted just
+            # now only serves to fit that key model; cheap next to the 600 queries)
+            if label.startswith("shipped wire codec"):
                 db = DescriptorDatabase(256, cfg, shipped, db.key_model)
             out = res_dir / f"setting{len(files)}.jsonl"
             run_setting(descs, db, out)

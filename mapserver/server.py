@@ -95,6 +95,7 @@ import numpy as np
 
 import protocol
 from mapserver.graph import FleetGraph, GraphConfig
+from mapserver.wire_codecs import DescriptorMismatch, UnknownCodec, WireCodecs
 from mapserver.recorder import (
     EVENTS_TOPIC,
     JOURNAL_TOPIC,
@@ -416,8 +417,6 @@ class MapServer:
         self._loc_last: dict[str, int] = {}          # robot -> seq of its last localisation attempt
         self._anchored: set[str] = set()
         self.closer = LoopCloser(self.loop_config)
-        from mapserver.wire_codecs import WireCodecs
-
         self.codecs = WireCodecs(config.codecs)
         self._inbox = _Inbox(config.inbox_max_items, config.inbox_max_bytes)
         self._robots: dict[str, _Robot] = {}
@@ -774,8 +773,6 @@ class MapServer:
             self._reject(key, reject_reason(exc), str(exc), data)
             return None
         assert isinstance(msg, Keyframe)
-        from mapserver.wire_codecs import DescriptorMismatch, UnknownCodec
-
         try:
             self.codecs.check(msg, self.loop_config.dim)
         except UnknownCodec as exc:
