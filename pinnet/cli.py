@@ -85,6 +85,10 @@ def make_pairs(
     robots: int = typer.Option(2, "--robots", min=1),
     frames: int = typer.Option(600, "--frames", min=2, help="Frames per robot (every --stride-th is kept)."),
     stride: int = typer.Option(5, "--stride", min=1),
+    min_distance: float = typer.Option(0.0, "--min-distance", min=0.0, help="Pairs' sensors at least this far "
+                                       "apart (m), e.g. 10 for a set of far pairs."),
+    max_distance: float = typer.Option(10.0, "--max-distance", min=0.1, help="Pairs' sensors at most this far "
+                                       "apart (m)."),
 ) -> None:
     """Cast pairs of overlapping scans with ground-truth transforms from simulated worlds
     (compact int16 npz; ~60-100 KB per scan). Evaluation worlds (seeds 200-299) are refused."""
@@ -99,7 +103,10 @@ def make_pairs(
     seeds = list(range(start, start + worlds))
     if not all(s in pool for s in seeds):
         raise typer.BadParameter(f"seeds {seeds[0]}..{seeds[-1]} leave the {split} range {pool.start}..{pool.stop - 1}")
-    ps = simulated_pair_set(seeds, styles.split(","), sensors.split(","), PairSetConfig(), robots=robots,
+    if min_distance >= max_distance:
+        raise typer.BadParameter(f"--min-distance {min_distance} must be below --max-distance {max_distance}")
+    cfg = PairSetConfig(min_pair_distance=min_distance, max_pair_distance=max_distance)
+    ps = simulated_pair_set(seeds, styles.split(","), sensors.split(","), cfg, robots=robots,
                             frames=frames, stride=stride)
     ps.save(out)
     print(f"wrote {out}: {ps.num_scans} scans, {len(ps)} pairs from worlds {seeds[0]}..{seeds[-1]} ({split})")

@@ -49,3 +49,26 @@ def test_training_validation_and_evaluation_seeds_are_disjoint():
     assert not set(TRAIN_SEEDS) & set(EVALUATION_SEEDS)
     assert not set(VALIDATION_SEEDS) & set(EVALUATION_SEEDS)
     assert split_of(7) == "train" and split_of(150) == "validation" and split_of(250) == "evaluation"
+
+
+def test_far_pair_sets_keep_only_pairs_in_the_distance_band():
+    from pinnet.training.pairs import select_pairs
+
+    rng = np.random.default_rng(0)
+    poses = np.tile(np.eye(4), (200, 1, 1))
+    poses[:, :2, 3] = rng.uniform(0, 60, (200, 2))
+    world = np.zeros(200, np.int64)
+    cfg = PairSetConfig(min_pair_distance=10.0, max_pair_distance=20.0, pairs_per_scan=50)
+    pairs = select_pairs(poses, world, cfg, np.random.default_rng(1))
+    d = np.linalg.norm(poses[pairs[:, 0], :3, 3] - poses[pairs[:, 1], :3, 3], axis=1)
+    assert len(pairs) > 100 and d.min() >= 10.0 and d.max() <= 20.0
+
+
+def test_make_pairs_refuses_an_empty_distance_band(tmp_path):
+    from typer.testing import CliRunner
+
+    from pinnet.cli import app
+
+    res = CliRunner().invoke(app, ["make-pairs", "--out", str(tmp_path / "p.npz"), "--min-distance", "12",
+                                   "--max-distance", "10"])
+    assert res.exit_code == 2 and "must be below" in res.output and not (tmp_path / "p.npz").exists()
