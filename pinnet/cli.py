@@ -129,6 +129,8 @@ def train(
                                          help="Steps trained on the circle + Chamfer losses only."),
     lr_decay_every: int = typer.Option(2000, "--lr-decay-every", min=1, help="Halve the rate every N steps."),
     resume: bool = typer.Option(False, "--resume", help="Continue from OUT/checkpoint.pt."),
+    init: Path = typer.Option(None, "--init", help="Fine-tune: start from these weights (e.g. a run's best.pt "
+                              "or the shipped file) with a fresh optimiser; with --resume the checkpoint wins."),
 ) -> None:
     """Train PinNet on pairs of overlapping scans with the paper's losses and augmentation.
     Checkpoints every few minutes; --resume continues exactly where it stopped."""
@@ -137,7 +139,7 @@ def train(
     cfg = TrainConfig(pairs=[str(p) for p in pairs], val_pairs=[str(p) for p in val_pairs], out=str(out),
                       preset=preset, steps=steps, lr=lr, seed=seed, threads=threads,
                       weight_transform=weight_transform, transform_warmup_steps=transform_warmup,
-                      lr_decay_every=lr_decay_every)
+                      lr_decay_every=lr_decay_every, init=None if init is None else str(init))
     summary = run(cfg, resume=resume)
     print(json.dumps(summary, indent=1, default=float))
 

@@ -87,3 +87,21 @@ def test_validation_inlier_ratio_counts_correspondences_that_the_true_pose_align
     assert correspondence_inlier_ratio(src, moved, T, s=100) == 1.0
     scrambled = SimpleNamespace(descriptors=desc[torch.randperm(300)], keypoints=moved.keypoints)
     assert correspondence_inlier_ratio(src, scrambled, T, s=100) < 0.1
+
+
+def test_fine_tuning_starts_from_the_given_weights_and_refuses_another_architecture(pairs_file, tmp_path):
+    import dataclasses
+
+    from pinnet.model import PinNet
+
+    first = train(_cfg(pairs_file, tmp_path / "first", 2), progress=False)
+    tuned = dataclasses.replace(_cfg(pairs_file, tmp_path / "tuned", 1), init=first["weights"], lr=1e-12)
+    # with a vanishing rate one step barely moves the weights: they are the given ones, not a fresh init
+    after = PinNet.load(train(tuned, progress=False)["weights"]).state_dict()
+    start = PinNet.load(first["weights"]).state_dict()
+    fresh = PinNet.load(train(_cfg(pairs_file, tmp_path / "fresh", 1), progress=False)["weights"]).state_dict()
+    key = next(k for k in start if start[k].dtype.is_floating_point and start[k].numel() > 8)
+    assert torch.allclose(after[key], start[key], atol=1e-6) and not torch.allclose(fresh[key], start[key], atol=1e-6)
+    other = dataclasses.replace(_cfg(pairs_file, tmp_path / "other", 1), preset="cpu", init=first["weights"])
+    with pytest.raises(ValueError, match="do not fit the 'cpu' preset"):
+        train(other, progress=False)

@@ -52,6 +52,9 @@ class TrainConfig:
     weight_chamfer: float = 1.0
     transform_warmup_steps: int = 2000
     augment: AugmentConfig = field(default_factory=AugmentConfig)
+    # Fine-tuning: start from these network weights (a PinNet checkpoint such as best.pt or
+    # the shipped file) with a fresh optimiser at step 0; None trains from the seed's init.
+    init: str | None = None
 
 
 LOG_FIELDS = ["step", "elapsed_s", "lr", "loss", "circle", "transform", "chamfer", "num_positives",
@@ -65,6 +68,11 @@ def _model_and_losses(cfg: TrainConfig):
     from pinnet.training.losses import LossConfig, pinnet_loss
 
     model = PinNet.from_config(PinNetConfig.preset(cfg.preset), seed=cfg.seed)
+    if cfg.init is not None:
+        try:
+            model.load_state_dict(PinNet.load(Path(cfg.init)).state_dict())
+        except RuntimeError as exc:  # another architecture: the parameter shapes disagree
+            raise ValueError(f"--init {cfg.init}: weights do not fit the {cfg.preset!r} preset ({exc})") from None
     full = LossConfig(weight_circle=cfg.weight_circle, weight_transform=cfg.weight_transform,
                       weight_chamfer=cfg.weight_chamfer)
     warm = replace(full, weight_transform=0.0)
