@@ -12,7 +12,7 @@ pinnet when the wire codec was fitted for the weights in use, float16 descriptor
 Compact keyframes (pinnet only): the shared wire codec (``pinnet fit-codec``, shipped beside
 the weights) caps the keypoints at its own 384 and sends int16 keypoints, uint8 scores and
 33-byte descriptor codes (OPQ + PQ 32 x 8 + an error byte) named by the codec's id, without
-normals: ~15 KB per keyframe instead of ~150 KB. The map server must hold the same codec.
+normals: ~15 KB per keyframe instead of ~190 KB. The map server must hold the same codec.
 """
 
 from __future__ import annotations
@@ -162,9 +162,10 @@ def compact_keyframe(encoded, codec_id: str, *, robot: str, seq: int, stamp: flo
 
 
 def _auto_wire(config: DescriberConfig) -> str:
-    """compact when the codec (``--codec`` or the packaged one) was fitted for the PinNet
-    weights in use, float16 otherwise (FPFH, other weights, no codec file). Measured on the
-    demo world: the same loops, merges and ATE as float16 at 1/13 of the bytes (BENCHMARKS.md)."""
+    """compact when the codec (``--codec`` or the packaged one) suits PinNet keyframes, holds
+    as many keypoints as asked, and was fitted for the weights in use; float16 otherwise
+    (FPFH, other weights, no codec file). Measured on the demo world: one loop fewer and
+    +2 mm ATE against float16, at 1/13 of the bytes (docs/BENCHMARKS.md)."""
     if config.name != "pinnet":
         return "float16"
     import hashlib
@@ -174,15 +175,35 @@ def _auto_wire(config: DescriberConfig) -> str:
     from pinnet.retrieval.codec_file import CodecFileError, default_codec_path, load_codec
 
     weights = Path(config.weights or os.environ.get("PINNET_WEIGHTS") or DEFAULT_WEIGHTS)
+    path = Path(config.codec) if config.codec is not None else default_codec_path()
     try:
-        _, meta = load_codec(Path(config.codec) if config.codec is not None else default_codec_path())
+        codec, meta = load_codec(path)
+    except (FileNotFoundError, CodecFileError) as exc:
+        (log.warning if config.codec is not None else log.info)(
+            "pinnet keyframes travel as float16: no usable wire codec (%s)", exc)
+        return "float16"
+    problem = _codec_problem(codec, path)
+    if problem is None and codec.config.max_keypoints is not None and config.keypoint_cap() > codec.config.max_keypoints:
+        problem = f"--max-keypoints {config.keypoint_cap()} is more than the codec's {codec.config.max_keypoints}"
+    if problem is None:
         fitted_for = meta.get("provenance", {}).get("weights_sha256")
-        ok = weights.is_file() and fitted_for == hashlib.sha256(weights.read_bytes()).hexdigest()
-    except (FileNotFoundError, CodecFileError):
-        ok = False
-    if not ok:
-        log.info("pinnet keyframes travel as float16: no wire codec fitted for %s (pinnet fit-codec)", weights)
-    return "compact" if ok else "float16"
+        if not (weights.is_file() and fitted_for == hashlib.sha256(weights.read_bytes()).hexdigest()):
+            problem = f"codec {path} was not fitted for {weights} (pinnet fit-codec)"
+    if problem is not None:
+        log.info("pinnet keyframes travel as float16: %s", problem)
+        return "float16"
+    return "compact"
+
+
+def _codec_problem(codec, path: Path) -> str | None:  # noqa: ANN001
+    """Why a codec cannot write compact PinNet keyframes, or None."""
+    cfg = codec.config
+    if cfg.keypoints != "int16" or cfg.scores != "uint8" or cfg.descriptors not in ("pq", "int8_dim"):
+        return (f"codec {path} must code int16 keypoints, uint8 scores and byte descriptor codes (it has "
+                f"{cfg.keypoints}, {cfg.scores}, {cfg.descriptors})")
+    if codec.dim != 256:
+        return f"codec {path} is for {codec.dim}-d descriptors, PinNet's are 256-d"
+    return None
 
 
 def _load_codec(config: DescriberConfig):  # noqa: ANN202
@@ -198,12 +219,9 @@ def _load_codec(config: DescriberConfig):  # noqa: ANN202
         raise DescriberError(f"compact keyframes: no codec file {path} (pinnet fit-codec --out {path})") from None
     except CodecFileError as exc:
         raise DescriberError(f"compact keyframes: {exc}") from None
-    cfg = codec.config
-    if cfg.keypoints != "int16" or cfg.scores != "uint8" or cfg.descriptors not in ("pq", "int8_dim"):
-        raise DescriberError(f"compact keyframes: codec {path} must code int16 keypoints, uint8 scores and byte "
-                             f"descriptor codes (it has {cfg.keypoints}, {cfg.scores}, {cfg.descriptors})")
-    if codec.dim != 256:
-        raise DescriberError(f"compact keyframes: codec {path} is for {codec.dim}-d descriptors, PinNet's are 256-d")
+    problem = _codec_problem(codec, path)
+    if problem is not None:
+        raise DescriberError(f"compact keyframes: {problem}")
     return codec, codec_id(codec)
 
 

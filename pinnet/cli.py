@@ -140,7 +140,10 @@ def train(
                       preset=preset, steps=steps, lr=lr, seed=seed, threads=threads,
                       weight_transform=weight_transform, transform_warmup_steps=transform_warmup,
                       lr_decay_every=lr_decay_every, init=None if init is None else str(init))
-    summary = run(cfg, resume=resume)
+    try:
+        summary = run(cfg, resume=resume)
+    except (FileNotFoundError, ValueError) as exc:  # a missing pair set, checkpoint or --init file
+        raise _batch_failure(exc) from None
     print(json.dumps(summary, indent=1, default=float))
 
 
@@ -155,7 +158,7 @@ def fit_codec(
     threads: int = typer.Option(2, "--threads", min=1, help="Describer threads."),
 ) -> None:
     """Fit the wire codec (OPQ + PQ 32 x 8 codebooks, 384 keypoints) that robots and the map
-    server share for compact keyframes (~15 KB instead of ~150 KB with fp16 PinNet
+    server share for compact keyframes (~15 KB instead of ~190 KB with fp16 PinNet
     descriptors), on PinNet descriptions of scans of training worlds."""
     import hashlib
     import os

@@ -49,6 +49,8 @@ def replay(
     from replay.processes import ReplayError
     from replay.run import run_replay
 
+    if wire not in ("auto", "float16", "float32", "compact"):
+        raise typer.BadParameter(f"--wire must be auto, float16, float32 or compact, got {wire!r}", param_hint="--wire")
     for s in sequences:
         if not (s / "velodyne").is_dir():
             raise typer.BadParameter(f"{s} is not a KITTI-layout sequence (no velodyne/ folder)", param_hint="--sequences")

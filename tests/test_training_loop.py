@@ -103,5 +103,18 @@ def test_fine_tuning_starts_from_the_given_weights_and_refuses_another_architect
     key = next(k for k in start if start[k].dtype.is_floating_point and start[k].numel() > 8)
     assert torch.allclose(after[key], start[key], atol=1e-6) and not torch.allclose(fresh[key], start[key], atol=1e-6)
     other = dataclasses.replace(_cfg(pairs_file, tmp_path / "other", 1), preset="cpu", init=first["weights"])
-    with pytest.raises(ValueError, match="do not fit the 'cpu' preset"):
+    with pytest.raises(ValueError, match="another configuration than the 'cpu' preset"):
         train(other, progress=False)
+    # The starting point is validated first (the bar best.pt must clear), and a resume needs
+    # the checkpoint only: the --init file may be gone, and stays recorded.
+    import json
+    import shutil
+
+    assert json.loads((tmp_path / "tuned" / "best.json").read_text())["step"] in (0, 1)
+    moved = tmp_path / "init.pt"
+    shutil.copy(first["weights"], moved)
+    run = dataclasses.replace(_cfg(pairs_file, tmp_path / "resumable", 1), init=str(moved))
+    train(run, progress=False)
+    moved.unlink()
+    train(dataclasses.replace(run, steps=2, init=None), resume=True, progress=False)
+    assert json.loads((tmp_path / "resumable" / "train_config.json").read_text())["init"] == str(moved)

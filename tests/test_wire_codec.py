@@ -198,3 +198,27 @@ def test_auto_wire_is_compact_only_for_the_weights_the_codec_was_fitted_for(smal
     shutil.copy(DEFAULT_WEIGHTS, copy)
     assert KeyframeBuilder(DescriberConfig("pinnet", weights=copy)).config.descriptor_dtype == "compact"
     assert KeyframeBuilder(DescriberConfig("pinnet", codec=path)).config.descriptor_dtype == "float16"
+    # Weights the packaged codec was not fitted for (an untrained tiny network): float16.
+    from pinnet.model import PinNet, PinNetConfig
+
+    other = tmp_path / "other.pt"
+    PinNet.from_config(PinNetConfig.preset("tiny"), seed=1).save(other)
+    assert KeyframeBuilder(DescriberConfig("pinnet", weights=other)).config.descriptor_dtype == "float16"
+    # More keypoints than the codec carries: float16 rather than silently dropping them.
+    assert KeyframeBuilder(DescriberConfig("pinnet", max_keypoints=500)).config.descriptor_dtype == "float16"
+
+
+def test_agent_and_replay_refuse_an_unknown_wire_form():
+    from typer.testing import CliRunner
+
+    from agents.cli import app as agent_app
+    from replay.cli import app as replay_app
+
+    res = CliRunner().invoke(agent_app, ["--fleet", "f1", "--robot", "r1", "--source", "kitti:/x", "--connect",
+                                         "tcp/127.0.0.1:7447", "--wire", "float8"])
+    assert res.exit_code == 2 and "--wire must be auto, float16, float32 or compact" in res.output
+    res = CliRunner().invoke(agent_app, ["--fleet", "f1", "--robot", "r1", "--source", "kitti:/x", "--connect",
+                                         "tcp/127.0.0.1:7447", "--wire", "compact", "--float32-descriptors"])
+    assert res.exit_code == 2 and "contradicts --wire compact" in res.output
+    res = CliRunner().invoke(replay_app, ["--sequences", "/nonexistent", "--out", "/tmp/x", "--wire", "float8"])
+    assert res.exit_code == 2 and "--wire must be" in res.output

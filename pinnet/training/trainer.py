@@ -62,17 +62,23 @@ LOG_FIELDS = ["step", "elapsed_s", "lr", "loss", "circle", "transform", "chamfer
 LOGGED_TERMS = LOG_FIELDS[4:10]
 
 
-def _model_and_losses(cfg: TrainConfig):
-    """The model and two loss functions: the warm-up one (no transformation term) and the full one."""
+def _model_and_losses(cfg: TrainConfig, init: str | None = None):
+    """The model (from ``init``'s weights when given) and two loss functions: the warm-up one
+    (no transformation term) and the full one."""
     from pinnet.model import PinNet, PinNetConfig
     from pinnet.training.losses import LossConfig, pinnet_loss
 
     model = PinNet.from_config(PinNetConfig.preset(cfg.preset), seed=cfg.seed)
-    if cfg.init is not None:
-        try:
-            model.load_state_dict(PinNet.load(Path(cfg.init)).state_dict())
-        except RuntimeError as exc:  # another architecture: the parameter shapes disagree
-            raise ValueError(f"--init {cfg.init}: weights do not fit the {cfg.preset!r} preset ({exc})") from None
+    if init is not None:
+        start = PinNet.load(Path(init))   # FileNotFoundError / ValueError name the file
+        # every setting, not only the parameter shapes (voxel, crop, embedding betas), must be
+        # the preset's; the thread count is a runtime choice
+        theirs = start.cfg.replace(num_threads=model.cfg.num_threads).to_dict()
+        if theirs != model.cfg.to_dict():
+            differ = sorted(k for k in theirs if theirs[k] != model.cfg.to_dict().get(k))
+            raise ValueError(f"--init {init}: weights of another configuration than the {cfg.preset!r} preset "
+                             f"(differs in {', '.join(differ[:6])})")
+        model.load_state_dict(start.state_dict())
     full = LossConfig(weight_circle=cfg.weight_circle, weight_transform=cfg.weight_transform,
                       weight_chamfer=cfg.weight_chamfer)
     warm = replace(full, weight_transform=0.0)
@@ -152,7 +158,9 @@ def _train(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
 
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    model, warmup_loss_fn, loss_fn = _model_and_losses(cfg)
+    # On resume the checkpoint holds the weights: --init is not read again (it may have moved)
+    # but stays recorded, from the checkpoint's own config when the resume did not repeat it.
+    model, warmup_loss_fn, loss_fn = _model_and_losses(cfg, None if resume else cfg.init)
     model.train()
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.lr_decay_every, gamma=cfg.lr_decay)
@@ -162,6 +170,8 @@ def _train(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
             raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
         step, extra = load_checkpoint(ckpt_path, model=model, optimizer=opt, scheduler=sched, rng=rng)
         elapsed0 = float(extra.get("elapsed_s", 0.0))
+        if cfg.init is None and extra.get("config", {}).get("init"):
+            cfg = replace(cfg, init=extra["config"]["init"])
     (out / "train_config.json").write_text(json.dumps(asdict(cfg), indent=1, default=str))
 
     log_path = out / "train_log.csv"
@@ -191,6 +201,14 @@ def _train(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
         log_file.flush()
         _plot(log_path, out / "train_curves.png")
 
+    if cfg.init is not None and step == 0 and val_set is not None:
+        # a fine-tune's starting point is the bar best.pt must clear
+        v_loss, v_inl = _validate(model, loss_fn, val_set, cfg)
+        best.update(step=0, val_corr_inliers=float(v_inl))
+        model.save(out / "best.pt", step=0, val_corr_inliers=best["val_corr_inliers"])
+        (out / "best.json").write_text(json.dumps(best) + "\n")
+        log.writerow({"step": 0, "elapsed_s": 0.0, "lr": sched.get_last_lr()[0], "val_loss": v_loss,
+                      "val_corr_inliers": v_inl})
     try:
         while step < cfg.steps:
             q = int(rng.integers(len(train_set)))
