@@ -131,15 +131,24 @@ def train(
     resume: bool = typer.Option(False, "--resume", help="Continue from OUT/checkpoint.pt."),
     init: Path = typer.Option(None, "--init", help="Fine-tune: start from these weights (e.g. a run's best.pt "
                               "or the shipped file) with a fresh optimiser; with --resume the checkpoint wins."),
+    scale_augment: str = typer.Option("1,1", "--scale-augment", help="MIN,MAX of a common scene-scale factor "
+                                      "applied to both scans of a pair (beyond the paper; 1,1 = off), "
+                                      "e.g. 0.5,1.1."),
 ) -> None:
     """Train PinNet on pairs of overlapping scans with the paper's losses and augmentation.
     Checkpoints every few minutes; --resume continues exactly where it stopped."""
+    from pinnet.training.augment import AugmentConfig
     from pinnet.training.trainer import TrainConfig, train as run
 
+    try:
+        lo, hi = (float(x) for x in scale_augment.split(","))
+        augment = AugmentConfig(scale=(lo, hi))
+    except ValueError as exc:
+        raise typer.BadParameter(f"--scale-augment {scale_augment!r}: {exc}") from None
     cfg = TrainConfig(pairs=[str(p) for p in pairs], val_pairs=[str(p) for p in val_pairs], out=str(out),
                       preset=preset, steps=steps, lr=lr, seed=seed, threads=threads,
                       weight_transform=weight_transform, transform_warmup_steps=transform_warmup,
-                      lr_decay_every=lr_decay_every, init=None if init is None else str(init))
+                      lr_decay_every=lr_decay_every, init=None if init is None else str(init), augment=augment)
     try:
         summary = run(cfg, resume=resume)
     except (FileNotFoundError, ValueError) as exc:  # a missing pair set, checkpoint or --init file

@@ -16,7 +16,7 @@ Presets (``PinNetConfig.preset(name)``):
 
 Environment overrides (read by :meth:`PinNetConfig.with_env`, never at import):
 ``PINNET_THREADS`` (torch threads used by ``describe``), ``PINNET_CROP`` (metres),
-``PINNET_FIRST_VOXEL`` (metres).
+``PINNET_FIRST_VOXEL`` (metres), ``PINNET_SCENE_SCALE`` (``auto``, ``off`` or a factor).
 """
 
 from __future__ import annotations
@@ -37,6 +37,12 @@ class PinNetConfig:
     crop_radius: float | None = 60.0     # m around the sensor; None keeps every point
     min_range: float = 0.0               # m, drop returns closer than this (ego vehicle)
     num_threads: int | None = 2          # torch threads inside describe(); None leaves torch's
+    # Scene-scale normalisation (scene_scale.py; ours): "auto" magnifies scenes smaller than
+    # the training worlds (extent < scene_extent m) by up to 1 / min_scene_scale; "off" or a
+    # fixed factor s (the cloud is divided by s) instead.
+    scene_scale: Literal["auto", "off"] | float = "auto"
+    scene_extent: float = 16.5           # m, 5th percentile of the training scans' extent (bench/scene_scale.py)
+    min_scene_scale: float = 0.25
 
     # --- KPConv-FPN backbone (Sec. III-B, KPConv, GeoTransformer) ------------------------------
     first_voxel: float = 0.6             # m, level-0 voxel; doubled per level
@@ -103,6 +109,13 @@ class PinNetConfig:
             raise ValueError(f"mahalanobis_form must be 'sqrt' or 'quadratic', got {self.mahalanobis_form!r}")
         if self.normal_angle not in ("unsigned", "signed"):
             raise ValueError(f"normal_angle must be 'unsigned' or 'signed', got {self.normal_angle!r}")
+        if isinstance(self.scene_scale, str):
+            if self.scene_scale not in ("auto", "off"):
+                raise ValueError(f"scene_scale must be 'auto', 'off' or a factor > 0, got {self.scene_scale!r}")
+        elif not self.scene_scale > 0:
+            raise ValueError(f"scene_scale must be 'auto', 'off' or a factor > 0, got {self.scene_scale!r}")
+        if not (self.scene_extent > 0 and 0 < self.min_scene_scale <= 1.0):
+            raise ValueError("scene_extent > 0 and 0 < min_scene_scale <= 1 required")
         if not 0 < self.table_step <= 1.0:
             raise ValueError("table_step must be in (0, 1] rad")
         for c in (*self.level_dims, self.init_dim, self.dense_dim):
@@ -148,7 +161,8 @@ class PinNetConfig:
             raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}") from None
 
     def with_env(self, environ: dict[str, str] | None = None) -> PinNetConfig:
-        """Copy with ``PINNET_THREADS`` / ``PINNET_CROP`` / ``PINNET_FIRST_VOXEL`` applied."""
+        """Copy with ``PINNET_THREADS`` / ``PINNET_CROP`` / ``PINNET_FIRST_VOXEL`` /
+        ``PINNET_SCENE_SCALE`` applied."""
         env = os.environ if environ is None else environ
         changes: dict[str, Any] = {}
         if env.get("PINNET_THREADS"):
@@ -158,6 +172,9 @@ class PinNetConfig:
             changes["crop_radius"] = None if crop in ("none", "0", "off") else float(crop)
         if env.get("PINNET_FIRST_VOXEL"):
             changes["first_voxel"] = float(env["PINNET_FIRST_VOXEL"])
+        if env.get("PINNET_SCENE_SCALE"):
+            scale = env["PINNET_SCENE_SCALE"].strip().lower()
+            changes["scene_scale"] = scale if scale in ("auto", "off") else float(scale)
         return self.replace(**changes) if changes else self
 
 

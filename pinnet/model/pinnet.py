@@ -15,6 +15,7 @@ overrides) and is deterministic: the same scan gives bit-identical output.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import time
 from collections.abc import Iterator, Sequence
@@ -32,6 +33,7 @@ from .backbone import KPConvFPN
 from .config import PinNetConfig
 from .embeddings import build_table_plan, pair_geometry
 from .keypoints import KeypointDetector, SaliencyHead
+from .scene_scale import scene_scale_for
 from .transformer import PlaneTransformer
 
 __all__ = ["CHECKPOINT_VERSION", "DEFAULT_WEIGHTS", "PinNet", "PinNetOutput", "crop_scan"]
@@ -61,7 +63,21 @@ class PinNetOutput:
     dense_voxel: float
     sparse_voxel: float
     timings_ms: dict[str, float] = field(default_factory=dict)
-    pyramid: Pyramid | None = field(default=None, repr=False)
+    pyramid: Pyramid | None = field(default=None, repr=False)  # in network units (/ scene_scale)
+    scene_scale: float = 1.0   # the cloud was divided by this before the network (scene_scale.py)
+
+    def in_metres(self, scale: float) -> PinNetOutput:
+        """The output of a cloud that was divided by ``scale``, mapped back to metres: points
+        x scale, covariances x scale^2; descriptors, scores and normals do not change (nor do
+        ``sigmas`` and ``pyramid``, which stay in network units)."""
+        if scale == 1.0:
+            return self
+        return dataclasses.replace(
+            self, keypoints=self.keypoints * scale, covariances=self.covariances * scale**2,
+            dense_points=self.dense_points * scale,
+            sparse_points=self.sparse_points * scale, dense_voxel=self.dense_voxel * scale,
+            sparse_voxel=self.sparse_voxel * scale, scene_scale=self.scene_scale * scale,
+        )
 
     def __len__(self) -> int:
         return len(self.keypoints)
@@ -80,13 +96,16 @@ class PinNetOutput:
 
 
 def crop_scan(points: np.ndarray, crop_radius: float | None, min_range: float = 0.0) -> np.ndarray:
-    """(N, 3|4+) array -> (M, 3) float32 finite points with min_range <= |p| <= crop_radius."""
+    """(N, 3|4+) array -> (M, 3) float32 finite points with min_range <= |p| <= crop_radius.
+
+    Points exactly at the origin always go: drivers write "no return" as (0, 0, 0) (7 % of the
+    real 32-beam pair's points), and they would all pile into one voxel."""
     arr = np.asarray(points)
     if arr.ndim != 2 or arr.shape[1] < 3:
         raise ValueError(f"points must be (N, 3) or (N, 4), got {arr.shape}")
     xyz = np.ascontiguousarray(arr[:, :3], dtype=np.float32)
     r2 = np.einsum("ij,ij->i", xyz, xyz)
-    keep = np.isfinite(r2) & (r2 >= min_range * min_range)
+    keep = np.isfinite(r2) & (r2 > 0.0) & (r2 >= min_range * min_range)
     if crop_radius is not None:
         keep &= r2 <= crop_radius * crop_radius
     return xyz if keep.all() else np.ascontiguousarray(xyz[keep])
@@ -211,9 +230,28 @@ class PinNet(nn.Module):
         env = os.environ.get("PINNET_THREADS", "").strip()
         return int(env) if env else self.cfg.num_threads
 
-    def preprocess(self, points: np.ndarray) -> Tensor:
-        """Crop as configured: (N, 3|4) numpy -> (M, 3) float32 tensor."""
-        return torch.from_numpy(crop_scan(points, self.cfg.crop_radius, self.cfg.min_range))
+    def scene_scale(self, points: np.ndarray) -> float:
+        """The factor ``describe`` divides this (cropped, finite) cloud by: 1 for scenes of
+        training size, less for smaller ones (``cfg.scene_scale``; scene_scale.py)."""
+        cfg = self.cfg
+        if cfg.scene_scale == "off":
+            return 1.0
+        if cfg.scene_scale == "auto":
+            return scene_scale_for(points, cfg.first_voxel, cfg.scene_extent, cfg.min_scene_scale)
+        return float(cfg.scene_scale)
+
+    def preprocess(self, points: np.ndarray) -> tuple[Tensor, float]:
+        """Crop and normalise the scale as configured: (N, 3|4) numpy -> ((M, 3) float32
+        tensor in network units, the scene scale s it was divided by). The scale is measured
+        on the cloud cropped in metres, as the training scans were; a magnified small scene is
+        cropped again in network units, so it keeps the distances the network knows."""
+        cfg = self.cfg
+        kept = crop_scan(points, None, cfg.min_range)
+        metric = crop_scan(kept, cfg.crop_radius)
+        scale = self.scene_scale(metric)
+        if scale == 1.0:
+            return torch.from_numpy(metric), 1.0
+        return torch.from_numpy(crop_scan(kept / np.float32(scale), cfg.crop_radius)), scale
 
     def describe_output(self, points: np.ndarray) -> PinNetOutput:
         """``describe`` without the conversion to numpy (timings include ``preprocess``)."""
@@ -222,11 +260,11 @@ class PinNet(nn.Module):
         try:
             with _torch_threads(self.threads()), torch.no_grad():
                 t = time.perf_counter()
-                xyz = self.preprocess(points).to(self.device)
+                xyz, scale = self.preprocess(points)
                 pre = (time.perf_counter() - t) * 1e3
                 if len(xyz) == 0:
                     raise ValueError("no points left to describe after cropping")
-                out = self(xyz)
+                out = self(xyz.to(self.device)).in_metres(scale)
             out.timings_ms = {"preprocess": pre, **out.timings_ms, "total": pre + out.timings_ms["total"]}
             return out
         finally:
@@ -268,7 +306,8 @@ class PinNet(nn.Module):
         """Load a checkpoint (default: ``PINNET_WEIGHTS`` or pinnet/weights/pinnet-cpu.pt).
 
         ``config`` replaces the stored one (e.g. another crop or thread count); its
-        architecture must match the weights. Raises FileNotFoundError when there is no file.
+        architecture must match the weights. Without it, the stored one with the
+        ``PINNET_*`` environment overrides (``PinNetConfig.with_env``). Raises FileNotFoundError when there is no file.
         """
         if path is None:
             path = os.environ.get("PINNET_WEIGHTS") or DEFAULT_WEIGHTS
@@ -289,7 +328,7 @@ class PinNet(nn.Module):
             raise ValueError(f"{path}: not a PinNet checkpoint")
         if ckpt.get("version") != CHECKPOINT_VERSION:
             raise ValueError(f"{path}: checkpoint version {ckpt.get('version')}, this code reads {CHECKPOINT_VERSION}")
-        cfg = config or PinNetConfig.from_dict(ckpt["config"])
+        cfg = config or PinNetConfig.from_dict(ckpt["config"]).with_env()
         net = cls(cfg)
         try:
             net.load_state_dict(ckpt["state_dict"])

@@ -1,5 +1,10 @@
 """The paper's training augmentation (section IV-A): random yaw in +-180 deg, roll and pitch in
-+-3 deg, translation up to +-2 / +-2 / +-1 m, 10 % of points dropped, N(0, 0.01) jitter."""
++-3 deg, translation up to +-2 / +-2 / +-1 m, 10 % of points dropped, N(0, 0.01) jitter.
+
+Beyond the paper, optionally a scene-scale factor (``scale``, off by default): both scans of a
+pair are shrunk or grown together, as if the same place were built smaller or larger, so the
+network learns descriptors that survive the scene sizes real sensors meet (a courtyard is
+not a street; bench/scene_scale.py). The factor is drawn log-uniformly."""
 
 from __future__ import annotations
 
@@ -16,6 +21,12 @@ class AugmentConfig:
     translation: tuple[float, float, float] = (2.0, 2.0, 1.0)
     dropout: float = 0.1
     jitter_sigma: float = 0.01
+    scale: tuple[float, float] = (1.0, 1.0)   # (min, max) common scene-scale factor; (1, 1) = off
+
+    def __post_init__(self) -> None:
+        lo, hi = self.scale
+        if not 0 < lo <= hi:
+            raise ValueError(f"scale augmentation needs 0 < min <= max, got {self.scale}")
 
 
 def random_rigid(rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
@@ -47,7 +58,15 @@ class AugmentedPair:
 
 def augment_pair(src: np.ndarray, tgt: np.ndarray, T_tgt_src: np.ndarray, rng: np.random.Generator,
                  cfg: AugmentConfig) -> AugmentedPair:
-    """Augment both scans independently; the ground truth becomes T' = A_t @ T @ inv(A_s)."""
+    """Augment both scans independently; the ground truth becomes T' = A_t @ T @ inv(A_s).
+    With scale augmentation both scans are first multiplied by one factor c (T's translation
+    too); nothing is drawn for it when it is off, so older runs resume exactly."""
+    lo, hi = cfg.scale
+    if (lo, hi) != (1.0, 1.0):
+        c = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+        src, tgt = src[:, :3] * c, tgt[:, :3] * c
+        T_tgt_src = T_tgt_src.copy()
+        T_tgt_src[:3, 3] *= c
     s, A_s = augment_scan(src, rng, cfg)
     t, A_t = augment_scan(tgt, rng, cfg)
     return AugmentedPair(s, t, A_t @ T_tgt_src @ np.linalg.inv(A_s), A_s[:3, 3].copy(), A_t[:3, 3].copy())

@@ -19,38 +19,16 @@ import numpy as np
 
 from pinnet.description import Describer, Description
 from pinnet.progress import progress_bar
-from pinnet.training.splits import EVALUATION_SEEDS
+from pinnet.training.drives import drive_scans
 
 if TYPE_CHECKING:
     from pinnet.retrieval.compression import KeyframeCodec
 
 __all__ = ["training_scans", "describe_scans", "fit_wire_codec"]
 
-_STYLES = ("town", "campus", "industrial")
-_SENSORS = ("hdl64", "os1-64", "vlp16")
-
-
 def training_scans(seeds: list[int], frames: int = 600, every: int = 3) -> list[np.ndarray]:
     """Scans of the given worlds: one robot each, every ``every``-th of ``frames`` frames."""
-    from pinnet.simulator import SimulationConfig, World, plan_fleet, sensor_profile
-    from pinnet.simulator.lidar import LidarSimulator
-
-    if set(seeds) & set(EVALUATION_SEEDS):
-        raise ValueError(f"world seeds {sorted(set(seeds) & set(EVALUATION_SEEDS))} are evaluation worlds")
-    out = []
-    bar = progress_bar(len(seeds) * len(range(0, frames, every)), "casting scans", "scan")
-    for k, seed in enumerate(seeds):
-        style, sensor = _STYLES[k % 3], _SENSORS[k % 3]
-        world = World(seed, style)
-        poses = next(iter(plan_fleet(world, SimulationConfig(world_seed=seed, style=style, robots=1,
-                                                             frames=frames, sensor=sensor)).values()))
-        prof = sensor_profile(sensor)
-        lidar = LidarSimulator(world, prof)
-        for f in range(0, len(poses), every):
-            out.append(lidar.scan(poses[f], f / prof.rate_hz, f, np.random.default_rng([seed, 3, 0, f])))
-            bar.update(1)
-    bar.close()
-    return out
+    return [scan for drive in drive_scans(seeds, frames, every) for scan in drive.scans]
 
 
 def describe_scans(describer: Describer, scans: Sequence[np.ndarray], desc: str = "describing") -> list[Description]:

@@ -113,7 +113,9 @@ def _validate(model, loss_fn, val: PairSet, cfg: TrainConfig) -> tuple[float, fl
     model.eval()
     with torch.no_grad():
         for q in idx:
-            pair = augment_pair(*val.pair(int(q)), rng, cfg.augment)
+            # validation keeps the paper's augmentation, so runs with and without scale
+            # augmentation compare on the same pairs
+            pair = augment_pair(*val.pair(int(q)), rng, replace(cfg.augment, scale=(1.0, 1.0)))
             a, b = _forward_pair(model, pair)
             losses.append(float(loss_fn(a, b, torch.from_numpy(pair.T_target_source).float())["total"]))
             inl.append(correspondence_inlier_ratio(a, b, pair.T_target_source))
