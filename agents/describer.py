@@ -59,7 +59,7 @@ class DescriberConfig:
 def _crop(points: np.ndarray, max_range: float | None, min_range: float) -> np.ndarray:
     xyz = np.asarray(points)[:, :3]
     r2 = np.einsum("ij,ij->i", xyz, xyz)
-    keep = np.isfinite(r2) & (r2 >= min_range * min_range)
+    keep = np.isfinite(r2) & (r2 > 0.0) & (r2 >= min_range * min_range)   # (0, 0, 0) is "no return"
     if max_range is not None:
         keep &= r2 <= max_range * max_range
     return xyz[keep]

@@ -94,7 +94,7 @@ def main() -> None:
     scans = [load_scan(f) for f in files]
     torch.set_num_threads(args.threads)
     names = [p.strip() for p in args.presets.split(",") if p.strip()]
-    nets = {name: PinNet.from_config(PinNetConfig.preset(name).replace(num_threads=args.threads), seed=0)
+    nets = {name: PinNet.from_config(PinNetConfig.preset(name).with_env().replace(num_threads=args.threads), seed=0)
             for name in names}
     probe_before = contention_probe()
     for net in nets.values():  # warm-up: first-call allocations, cached embedding grids

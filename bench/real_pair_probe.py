@@ -40,10 +40,13 @@ def load_net(a: argparse.Namespace):
 
     if a.weights:
         return PinNet.load(a.weights), "weights"
+    from pinnet.model import PinNetConfig
+
+    cfg = PinNetConfig.preset(a.preset).with_env()   # PINNET_SCENE_SCALE=off: without scale normalisation
     if a.untrained:
-        return PinNet.from_config(a.preset, seed=0).eval(), "untrained"
+        return PinNet.from_config(cfg, seed=0).eval(), "untrained"
     state = torch.load(a.checkpoint, map_location="cpu", weights_only=False)
-    net = PinNet.from_config(a.preset)
+    net = PinNet.from_config(cfg)
     net.load_state_dict(state["model"])
     return net.eval(), f"training step {state['step']}"
 

@@ -68,6 +68,14 @@ def test_tiny_or_empty_scans_give_an_empty_description():
         assert len(d) == 0 and d.descriptors.shape == (0, 33)
 
 
+def test_points_at_the_origin_are_no_returns_and_change_nothing(real_pair, description):
+    scan = real_pair[0]
+    assert (np.linalg.norm(scan[:, :3], axis=1) == 0).sum() > 1000    # the real driver writes them
+    cleaned = FPFHDescriber().describe(scan[np.any(scan[:, :3] != 0, axis=1)])
+    assert np.array_equal(cleaned.keypoints, description.keypoints)
+    assert np.array_equal(cleaned.descriptors, description.descriptors)
+
+
 def test_range_crop_drops_far_points(real_pair):
     d = FPFHDescriber(FPFHConfig(max_range=15.0, max_keypoints=None)).describe(real_pair[0])
     assert np.linalg.norm(d.keypoints, axis=1).max() <= 15.0 + 1e-3

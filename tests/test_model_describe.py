@@ -121,6 +121,8 @@ def test_load_without_weights_raises_a_helpful_file_not_found(tmp_path, monkeypa
 
 
 def test_checkpoint_round_trip_reproduces_the_network(net, cfg, scan, tmp_path, monkeypatch):
+    for var in ("PINNET_THREADS", "PINNET_CROP", "PINNET_FIRST_VOXEL", "PINNET_SCENE_SCALE"):
+        monkeypatch.delenv(var, raising=False)
     path = net.save(tmp_path / "w" / "pinnet-test.pt", note="test")
     ckpt = torch.load(path, weights_only=True)
     assert ckpt["version"] == CHECKPOINT_VERSION and ckpt["config"]["first_voxel"] == cfg.first_voxel

@@ -74,6 +74,26 @@ def test_auto_leaves_outdoor_scans_alone_and_magnifies_small_scenes(scan):
     assert PinNet(net.cfg.replace(scene_scale="off")).scene_scale(scan * np.float32(0.4)) == 1.0
 
 
+def test_auto_describes_a_small_scene_at_the_scale_it_measures(tiny, scan):
+    """describe with "auto" is describe with the fixed factor it measured, and a scene far
+    larger than the reference is described exactly as without normalisation."""
+    weights = PinNet.from_config(tiny, seed=0).state_dict()
+
+    def net(**changes):
+        n = PinNet(tiny.replace(**changes)).eval()
+        n.load_state_dict(weights)
+        return n
+
+    auto = net(scene_scale="auto", scene_extent=4 * scene_extent(scan, tiny.first_voxel))
+    s = auto.scene_scale(crop_scan(scan, tiny.scene_extent_crop))
+    assert 0.2 < s < 0.3
+    a, b = auto.describe(scan), net(scene_scale=s).describe(scan)
+    assert np.array_equal(a.descriptors, b.descriptors) and np.array_equal(a.keypoints, b.keypoints)
+    big = net(scene_scale="auto", scene_extent=0.5 * scene_extent(scan, tiny.first_voxel)).describe(scan)
+    off = net(scene_scale="off").describe(scan)
+    assert np.array_equal(big.descriptors, off.descriptors) and np.array_equal(big.keypoints, off.keypoints)
+
+
 def test_describe_drops_points_at_the_origin_that_drivers_write_for_no_return(tiny, scan):
     net = PinNet.from_config(tiny.replace(scene_scale="off"), seed=0)
     zeros = np.zeros((5000, 3), np.float32)
@@ -90,6 +110,8 @@ def test_scene_scale_settings_are_checked_and_read_from_the_environment(tiny, tm
         tiny.replace(min_scene_scale=0.0)
     assert tiny.with_env({"PINNET_SCENE_SCALE": "off"}).scene_scale == "off"
     assert tiny.with_env({"PINNET_SCENE_SCALE": "0.5"}).scene_scale == 0.5
+    with pytest.raises(ValueError, match="PINNET_SCENE_SCALE"):
+        tiny.with_env({"PINNET_SCENE_SCALE": "big"})
     path = PinNet.from_config(tiny).save(tmp_path / "tiny.pt")
     monkeypatch.setenv("PINNET_SCENE_SCALE", "off")
     assert PinNet.load(path).cfg.scene_scale == "off"             # load applies the overrides

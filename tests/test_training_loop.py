@@ -118,3 +118,20 @@ def test_fine_tuning_starts_from_the_given_weights_and_refuses_another_architect
     moved.unlink()
     train(dataclasses.replace(run, steps=2, init=None), resume=True, progress=False)
     assert json.loads((tmp_path / "resumable" / "train_config.json").read_text())["init"] == str(moved)
+
+
+def test_a_resume_keeps_the_runs_augmentation_and_env_overrides_do_not_break_fine_tuning(pairs_file, tmp_path,
+                                                                                        monkeypatch):
+    import dataclasses
+
+    from pinnet.training.augment import AugmentConfig
+
+    scaled = dataclasses.replace(_cfg(pairs_file, tmp_path / "scaled", 1), augment=AugmentConfig(scale=(0.6, 1.1)))
+    first = train(scaled, progress=False)
+    with pytest.raises(ValueError, match="augmentation"):   # forgetting --scale-augment on resume
+        train(dataclasses.replace(scaled, steps=2, augment=AugmentConfig()), resume=True, progress=False)
+    train(dataclasses.replace(scaled, steps=2), resume=True, progress=False)
+    # describe-time overrides in the environment are not "another configuration" for --init
+    monkeypatch.setenv("PINNET_SCENE_SCALE", "off")
+    monkeypatch.setenv("PINNET_CROP", "10")
+    train(dataclasses.replace(_cfg(pairs_file, tmp_path / "tuned", 1), init=first["weights"]), progress=False)

@@ -98,6 +98,7 @@ def describer_from_spec(spec: DescriberSpec, weights: str | PathLike[str] | None
             raise DescriberUnavailable(
                 f"{path} is not the checkpoint this map was built with (SHA-256 {digest[:12]}..., the map "
                 f"expects {spec.weights_sha256[:12]}...): pass that checkpoint with --weights, or rebuild the map")
-        net.cfg = PinNetConfig.from_dict(spec.config)
+        # maps built before scene-scale normalisation existed were described without it
+        net.cfg = PinNetConfig.from_dict({"scene_scale": "off", **spec.config})
         return net
     raise DescriberUnavailable(f"this map was built with an unknown describer {spec.name!r}")

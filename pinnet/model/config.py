@@ -42,6 +42,7 @@ class PinNetConfig:
     # fixed factor s (the cloud is divided by s) instead.
     scene_scale: Literal["auto", "off"] | float = "auto"
     scene_extent: float = 16.5           # m, 5th percentile of the training scans' extent (bench/scene_scale.py)
+    scene_extent_crop: float = 60.0      # m, the extent is measured within this range, whatever crop_radius is
     min_scene_scale: float = 0.25
 
     # --- KPConv-FPN backbone (Sec. III-B, KPConv, GeoTransformer) ------------------------------
@@ -114,8 +115,8 @@ class PinNetConfig:
                 raise ValueError(f"scene_scale must be 'auto', 'off' or a factor > 0, got {self.scene_scale!r}")
         elif not self.scene_scale > 0:
             raise ValueError(f"scene_scale must be 'auto', 'off' or a factor > 0, got {self.scene_scale!r}")
-        if not (self.scene_extent > 0 and 0 < self.min_scene_scale <= 1.0):
-            raise ValueError("scene_extent > 0 and 0 < min_scene_scale <= 1 required")
+        if not (self.scene_extent > 0 and self.scene_extent_crop > 0 and 0 < self.min_scene_scale <= 1.0):
+            raise ValueError("scene_extent > 0, scene_extent_crop > 0 and 0 < min_scene_scale <= 1 required")
         if not 0 < self.table_step <= 1.0:
             raise ValueError("table_step must be in (0, 1] rad")
         for c in (*self.level_dims, self.init_dim, self.dense_dim):
@@ -174,7 +175,10 @@ class PinNetConfig:
             changes["first_voxel"] = float(env["PINNET_FIRST_VOXEL"])
         if env.get("PINNET_SCENE_SCALE"):
             scale = env["PINNET_SCENE_SCALE"].strip().lower()
-            changes["scene_scale"] = scale if scale in ("auto", "off") else float(scale)
+            try:
+                changes["scene_scale"] = scale if scale in ("auto", "off") else float(scale)
+            except ValueError:
+                raise ValueError(f"PINNET_SCENE_SCALE={scale!r}: use auto, off or a factor > 0") from None
         return self.replace(**changes) if changes else self
 
 

@@ -9,7 +9,9 @@ geometric transformer, its checkpoint format and the ``describe`` inference API.
 ``forward`` takes one (already cropped) scan per call and is differentiable (the losses in
 pinnet.training.losses take the outputs of a source and a target scan). ``describe`` crops,
 runs in eval mode without gradients on ``num_threads`` torch threads (``PINNET_THREADS``
-overrides) and is deterministic: the same scan gives bit-identical output.
+overrides) and is deterministic: the same scan gives bit-identical output. Scenes smaller
+than the training worlds are magnified before the network and mapped back to metres after it
+(``PinNetConfig.scene_scale``, scene_scale.py).
 """
 
 from __future__ import annotations
@@ -231,8 +233,9 @@ class PinNet(nn.Module):
         return int(env) if env else self.cfg.num_threads
 
     def scene_scale(self, points: np.ndarray) -> float:
-        """The factor ``describe`` divides this (cropped, finite) cloud by: 1 for scenes of
-        training size, less for smaller ones (``cfg.scene_scale``; scene_scale.py)."""
+        """The factor ``describe`` divides this cloud (finite points within
+        ``cfg.scene_extent_crop``) by: 1 for scenes of training size, less for smaller ones
+        (``cfg.scene_scale``; scene_scale.py)."""
         cfg = self.cfg
         if cfg.scene_scale == "off":
             return 1.0
@@ -242,16 +245,14 @@ class PinNet(nn.Module):
 
     def preprocess(self, points: np.ndarray) -> tuple[Tensor, float]:
         """Crop and normalise the scale as configured: (N, 3|4) numpy -> ((M, 3) float32
-        tensor in network units, the scene scale s it was divided by). The scale is measured
-        on the cloud cropped in metres, as the training scans were; a magnified small scene is
-        cropped again in network units, so it keeps the distances the network knows."""
+        tensor in network units, the scene scale s it was divided by). The extent is measured
+        within ``scene_extent_crop`` of the sensor, as on the training scans, whatever the crop;
+        a magnified small scene is cropped in network units, so it keeps the distances the
+        network knows."""
         cfg = self.cfg
         kept = crop_scan(points, None, cfg.min_range)
-        metric = crop_scan(kept, cfg.crop_radius)
-        scale = self.scene_scale(metric)
-        if scale == 1.0:
-            return torch.from_numpy(metric), 1.0
-        return torch.from_numpy(crop_scan(kept / np.float32(scale), cfg.crop_radius)), scale
+        scale = self.scene_scale(crop_scan(kept, cfg.scene_extent_crop))
+        return torch.from_numpy(crop_scan(kept if scale == 1.0 else kept / np.float32(scale), cfg.crop_radius)), scale
 
     def describe_output(self, points: np.ndarray) -> PinNetOutput:
         """``describe`` without the conversion to numpy (timings include ``preprocess``)."""
@@ -302,12 +303,13 @@ class PinNet(nn.Module):
         path: str | os.PathLike[str] | None = None,
         config: PinNetConfig | None = None,
         device: str | torch.device = "cpu",
+        env: bool = True,
     ) -> PinNet:
         """Load a checkpoint (default: ``PINNET_WEIGHTS`` or pinnet/weights/pinnet-cpu.pt).
 
         ``config`` replaces the stored one (e.g. another crop or thread count); its
         architecture must match the weights. Without it, the stored one with the
-        ``PINNET_*`` environment overrides (``PinNetConfig.with_env``). Raises FileNotFoundError when there is no file.
+        ``PINNET_*`` environment overrides (``PinNetConfig.with_env``) unless ``env`` is False. Raises FileNotFoundError when there is no file.
         """
         if path is None:
             path = os.environ.get("PINNET_WEIGHTS") or DEFAULT_WEIGHTS
@@ -328,7 +330,8 @@ class PinNet(nn.Module):
             raise ValueError(f"{path}: not a PinNet checkpoint")
         if ckpt.get("version") != CHECKPOINT_VERSION:
             raise ValueError(f"{path}: checkpoint version {ckpt.get('version')}, this code reads {CHECKPOINT_VERSION}")
-        cfg = config or PinNetConfig.from_dict(ckpt["config"]).with_env()
+        stored = PinNetConfig.from_dict(ckpt["config"])
+        cfg = config or (stored.with_env() if env else stored)
         net = cls(cfg)
         try:
             net.load_state_dict(ckpt["state_dict"])

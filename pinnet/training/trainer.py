@@ -62,6 +62,11 @@ LOG_FIELDS = ["step", "elapsed_s", "lr", "loss", "circle", "transform", "chamfer
 LOGGED_TERMS = LOG_FIELDS[4:10]
 
 
+def _tuples(d: dict) -> dict:
+    """A config read back from JSON/pickle: lists as the dataclass's tuples."""
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+
+
 def _model_and_losses(cfg: TrainConfig, init: str | None = None):
     """The model (from ``init``'s weights when given) and two loss functions: the warm-up one
     (no transformation term) and the full one."""
@@ -70,7 +75,7 @@ def _model_and_losses(cfg: TrainConfig, init: str | None = None):
 
     model = PinNet.from_config(PinNetConfig.preset(cfg.preset), seed=cfg.seed)
     if init is not None:
-        start = PinNet.load(Path(init))   # FileNotFoundError / ValueError name the file
+        start = PinNet.load(Path(init), env=False)   # FileNotFoundError / ValueError name the file
         # every setting, not only the parameter shapes (voxel, crop, embedding betas), must be
         # the preset's; the thread count is a runtime choice
         theirs = start.cfg.replace(num_threads=model.cfg.num_threads).to_dict()
@@ -174,6 +179,10 @@ def _train(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
         elapsed0 = float(extra.get("elapsed_s", 0.0))
         if cfg.init is None and extra.get("config", {}).get("init"):
             cfg = replace(cfg, init=extra["config"]["init"])
+        theirs = extra.get("config", {}).get("augment")
+        if theirs is not None and asdict(cfg.augment) != {**asdict(AugmentConfig()), **_tuples(theirs)}:
+            raise ValueError(f"--resume: {ckpt_path} was trained with augmentation {theirs}, not "
+                             f"{asdict(cfg.augment)}; resume with the same settings (e.g. --scale-augment)")
     (out / "train_config.json").write_text(json.dumps(asdict(cfg), indent=1, default=str))
 
     log_path = out / "train_log.csv"
