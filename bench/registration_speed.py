@@ -185,8 +185,8 @@ def section_real_trials(real, describer, cfg, trials: int) -> None:
           f"| {re.max():.3f} | {np.mean(acc):.0%} | {1e3 * np.median(ts):.0f} ms |")
 
 
-def section_compare(sim_pairs, describer, cfg, title: str, pinnet=None) -> None:  # noqa: ANN001
-    methods = {
+def section_compare(sim_pairs, describer, cfg, title: str, pinnet=None, only_pinnet=False) -> None:  # noqa: ANN001
+    methods = {} if only_pinnet else {
         "FPFH + mutual + clique + GICP (default)": (describer, cfg),
         "FPFH + mutual + RANSAC + GICP": (describer, replace(cfg, robust=RobustConfig(method="ransac"))),
         "FPFH + top-s + SVD + GICP (paper's plain pipeline)": (describer, RegistrationConfig.paper()),
@@ -225,6 +225,8 @@ def section_compare(sim_pairs, describer, cfg, title: str, pinnet=None) -> None:
             total.append(t2 - t0)
             reg.append(t2 - t1)
         row(name, Ts, coarse, total, reg)
+    if only_pinnet:
+        return
     Ts, total, coarse = [], [], []
     for p in progress(sim_pairs, desc="open3d peer", unit="pair"):
         t0 = time.perf_counter()
@@ -276,6 +278,8 @@ def main() -> None:
     ap.add_argument("--only-compare", action="store_true", help="run section 3 alone")
     ap.add_argument("--pinnet", default=None, metavar="WEIGHTS", help="section 3: also PinNet with these "
                     "weights ('default': PinNet.load()'s) behind the same engine")
+    ap.add_argument("--only-pinnet", action="store_true", help="section 3: the PinNet rows alone (comparing "
+                    "weights on the same pairs; needs --pinnet)")
     args = ap.parse_args()
     seeds = parse_seeds(args.seeds)
     compare_seeds = parse_seeds(args.compare_seeds) if args.compare_seeds else seeds
@@ -303,11 +307,13 @@ def main() -> None:
         section_speed(real, sim, describer, cfg, args.reps, args.sensor)
         section_real_trials(real, describer, cfg, args.trials)
     pinnet = None
+    if args.only_pinnet and not args.pinnet:
+        raise SystemExit("--only-pinnet needs --pinnet WEIGHTS")
     if args.pinnet:
         from pinnet.batch.describers import make_describer
 
         pinnet = make_describer("pinnet", None if args.pinnet == "default" else args.pinnet, 2)
-    section_compare(sim, describer, cfg, title, pinnet)
+    section_compare(sim, describer, cfg, title, pinnet, args.only_pinnet)
     if not (args.skip_verification or args.only_compare):
         section_verification(seeds, describer, cfg, args.pairs)
         if args.eval_seeds:

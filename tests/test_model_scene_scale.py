@@ -85,7 +85,7 @@ def test_auto_describes_a_small_scene_at_the_scale_it_measures(tiny, scan):
         return n
 
     auto = net(scene_scale="auto", scene_extent=4 * scene_extent(scan, tiny.first_voxel))
-    s = auto.scene_scale(crop_scan(scan, tiny.scene_extent_crop))
+    s = auto.scene_scale(crop_scan(scan, tiny.extent_radius))
     assert 0.2 < s < 0.3
     a, b = auto.describe(scan), net(scene_scale=s).describe(scan)
     assert np.array_equal(a.descriptors, b.descriptors) and np.array_equal(a.keypoints, b.keypoints)

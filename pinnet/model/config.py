@@ -42,7 +42,7 @@ class PinNetConfig:
     # fixed factor s (the cloud is divided by s) instead.
     scene_scale: Literal["auto", "off"] | float = "auto"
     scene_extent: float = 16.5           # m, 5th percentile of the training scans' extent (bench/scene_scale.py)
-    scene_extent_crop: float = 60.0      # m, the extent is measured within this range, whatever crop_radius is
+    scene_extent_crop: float = 60.0      # m, the extent is measured within this range (or crop_radius if less)
     min_scene_scale: float = 0.25
 
     # --- KPConv-FPN backbone (Sec. III-B, KPConv, GeoTransformer) ------------------------------
@@ -130,6 +130,14 @@ class PinNetConfig:
     @property
     def voxel_sizes(self) -> tuple[float, ...]:
         return tuple(self.first_voxel * 2.0**level for level in range(self.num_levels))
+
+    @property
+    def extent_radius(self) -> float:
+        """Where ``describe`` measures a scene's extent: within ``scene_extent_crop`` of the
+        sensor, or the crop if that is smaller -- two scans cropped alike (a localisation query
+        and a virtual scan of the map) then measure the same extent."""
+        crop = self.crop_radius if self.crop_radius is not None else float("inf")
+        return float(min(crop, self.scene_extent_crop))
 
     @property
     def dense_voxel(self) -> float:

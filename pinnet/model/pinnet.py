@@ -234,7 +234,7 @@ class PinNet(nn.Module):
 
     def scene_scale(self, points: np.ndarray) -> float:
         """The factor ``describe`` divides this cloud (finite points within
-        ``cfg.scene_extent_crop``) by: 1 for scenes of training size, less for smaller ones
+        ``cfg.extent_radius``) by: 1 for scenes of training size, less for smaller ones
         (``cfg.scene_scale``; scene_scale.py)."""
         cfg = self.cfg
         if cfg.scene_scale == "off":
@@ -246,12 +246,12 @@ class PinNet(nn.Module):
     def preprocess(self, points: np.ndarray) -> tuple[Tensor, float]:
         """Crop and normalise the scale as configured: (N, 3|4) numpy -> ((M, 3) float32
         tensor in network units, the scene scale s it was divided by). The extent is measured
-        within ``scene_extent_crop`` of the sensor, as on the training scans, whatever the crop;
-        a magnified small scene is cropped in network units, so it keeps the distances the
-        network knows."""
+        within ``cfg.extent_radius`` of the sensor (60 m, as on the training scans, unless the
+        crop is smaller); a magnified small scene is cropped in network units, so it keeps the
+        distances the network knows."""
         cfg = self.cfg
         kept = crop_scan(points, None, cfg.min_range)
-        scale = self.scene_scale(crop_scan(kept, cfg.scene_extent_crop))
+        scale = self.scene_scale(crop_scan(kept, cfg.extent_radius))
         return torch.from_numpy(crop_scan(kept if scale == 1.0 else kept / np.float32(scale), cfg.crop_radius)), scale
 
     def describe_output(self, points: np.ndarray) -> PinNetOutput:
