@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pinnet.datasets.returns import real_returns
 from protocol import Keyframe
 
 __all__ = ["DEFAULT_MAX_KEYPOINTS", "DESCRIBERS", "DescriberConfig", "DescriberError", "KeyframeBuilder",
@@ -59,7 +60,7 @@ class DescriberConfig:
 def _crop(points: np.ndarray, max_range: float | None, min_range: float) -> np.ndarray:
     xyz = np.asarray(points)[:, :3]
     r2 = np.einsum("ij,ij->i", xyz, xyz)
-    keep = np.isfinite(r2) & (r2 > 0.0) & (r2 >= min_range * min_range)   # (0, 0, 0) is "no return"
+    keep = real_returns(xyz) & (r2 >= min_range * min_range)
     if max_range is not None:
         keep &= r2 <= max_range * max_range
     return xyz[keep]

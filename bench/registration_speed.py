@@ -281,6 +281,8 @@ def main() -> None:
     ap.add_argument("--only-pinnet", action="store_true", help="section 3: the PinNet rows alone (comparing "
                     "weights on the same pairs; needs --pinnet)")
     args = ap.parse_args()
+    if args.only_pinnet and not (args.pinnet and args.only_compare):
+        raise SystemExit("--only-pinnet needs --pinnet WEIGHTS and --only-compare")
     seeds = parse_seeds(args.seeds)
     compare_seeds = parse_seeds(args.compare_seeds) if args.compare_seeds else seeds
     describer = FPFHDescriber()
@@ -307,8 +309,6 @@ def main() -> None:
         section_speed(real, sim, describer, cfg, args.reps, args.sensor)
         section_real_trials(real, describer, cfg, args.trials)
     pinnet = None
-    if args.only_pinnet and not args.pinnet:
-        raise SystemExit("--only-pinnet needs --pinnet WEIGHTS")
     if args.pinnet:
         from pinnet.batch.describers import make_describer
 

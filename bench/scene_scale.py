@@ -48,7 +48,7 @@ PERCENTILES = (1, 5, 25, 50)
 
 def training_extents(net: PinNet, seeds: list[int], frames: int, every: int) -> np.ndarray:
     cfg = net.cfg
-    return np.array([scene_extent(crop_scan(s, cfg.extent_radius, cfg.min_range), cfg.first_voxel)
+    return np.array([scene_extent(crop_scan(s, cfg.scene_extent_crop, cfg.min_range), cfg.first_voxel)
                      for d in drive_scans(seeds, frames, every, "training scans") for s in d.scans])
 
 

@@ -84,9 +84,10 @@ def test_auto_describes_a_small_scene_at_the_scale_it_measures(tiny, scan):
         n.load_state_dict(weights)
         return n
 
-    auto = net(scene_scale="auto", scene_extent=4 * scene_extent(scan, tiny.first_voxel))
-    s = auto.scene_scale(crop_scan(scan, tiny.extent_radius))
-    assert 0.2 < s < 0.3
+    measured = scene_extent(crop_scan(scan, tiny.scene_extent_crop), tiny.first_voxel)
+    auto = net(scene_scale="auto", scene_extent=1.6 * measured)
+    s = auto.describe_output(scan).scene_scale
+    assert s == pytest.approx(1 / 1.6)                 # measured, not clamped at min_scene_scale
     a, b = auto.describe(scan), net(scene_scale=s).describe(scan)
     assert np.array_equal(a.descriptors, b.descriptors) and np.array_equal(a.keypoints, b.keypoints)
     big = net(scene_scale="auto", scene_extent=0.5 * scene_extent(scan, tiny.first_voxel)).describe(scan)
@@ -110,8 +111,9 @@ def test_scene_scale_settings_are_checked_and_read_from_the_environment(tiny, tm
         tiny.replace(min_scene_scale=0.0)
     assert tiny.with_env({"PINNET_SCENE_SCALE": "off"}).scene_scale == "off"
     assert tiny.with_env({"PINNET_SCENE_SCALE": "0.5"}).scene_scale == 0.5
-    with pytest.raises(ValueError, match="PINNET_SCENE_SCALE"):
-        tiny.with_env({"PINNET_SCENE_SCALE": "big"})
+    for bad in ("big", "0"):
+        with pytest.raises(ValueError, match="PINNET_SCENE_SCALE"):
+            tiny.with_env({"PINNET_SCENE_SCALE": bad})
     path = PinNet.from_config(tiny).save(tmp_path / "tiny.pt")
     monkeypatch.setenv("PINNET_SCENE_SCALE", "off")
     assert PinNet.load(path).cfg.scene_scale == "off"             # load applies the overrides

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pinnet.datasets.returns import real_returns
 from pinnet.description import Description
 
 
@@ -88,7 +89,7 @@ class FPFHDescriber:
 
         cfg = self.config
         P = np.asarray(points)[:, :3].astype(np.float64)
-        P = P[np.all(np.isfinite(P), axis=1) & np.any(P != 0.0, axis=1)]   # (0, 0, 0): a driver's "no return"
+        P = P[real_returns(P)]
         if cfg.max_range is not None or cfg.min_range > 0:
             r = np.linalg.norm(P, axis=1)
             P = P[(r >= cfg.min_range) & (r <= (cfg.max_range if cfg.max_range is not None else np.inf))]
@@ -144,7 +145,7 @@ def _fpfh_cloud(points: np.ndarray, cfg: FPFHConfig):
     import open3d as o3d
 
     P = np.asarray(points)[:, :3].astype(np.float64)
-    cloud = _legacy_cloud(P[np.all(np.isfinite(P), axis=1) & np.any(P != 0.0, axis=1)]).voxel_down_sample(cfg.voxel)
+    cloud = _legacy_cloud(P[real_returns(P)]).voxel_down_sample(cfg.voxel)
     normals, _, _ = local_shape(cloud, cfg.normal_neighbors)
     cloud.normals = o3d.utility.Vector3dVector(normals)
     feat = o3d.pipelines.registration.Feature()

@@ -4,7 +4,8 @@ A descriptor map only works with the describer that built it (same kind, same se
 weights), so the map stores a :class:`DescriberSpec` and localisation rebuilds the describer
 from it: ``fpfh`` from its stored configuration, ``pinnet`` from a checkpoint whose SHA-256
 must equal the one recorded at build time. Both crop to the submap radius, so a query scan
-and a virtual scan of the map describe the same extent.
+and a virtual scan of the map describe the same extent (PinNet without scene-scale
+normalisation, for the same reason).
 """
 
 from __future__ import annotations
@@ -61,7 +62,10 @@ def _load_pinnet(weights: str | PathLike[str] | None, radius: float):
             "checkpoint with --weights W (or set PINNET_WEIGHTS), or use --describer fpfh.") from None
     except ValueError as exc:
         raise DescriberUnavailable(f"{exc}; pass another checkpoint with --weights, or use --describer fpfh") from None
-    net.cfg = net.cfg.replace(crop_radius=float(radius))
+    # Scene-scale normalisation stays off here: a query and a virtual scan of the map measure
+    # different extents (the virtual scan ends at the submap radius), and a network trained at
+    # one scale does not forgive describing them at two.
+    net.cfg = net.cfg.replace(crop_radius=float(radius), scene_scale="off")
     return net, path
 
 

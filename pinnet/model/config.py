@@ -42,7 +42,7 @@ class PinNetConfig:
     # fixed factor s (the cloud is divided by s) instead.
     scene_scale: Literal["auto", "off"] | float = "auto"
     scene_extent: float = 16.5           # m, 5th percentile of the training scans' extent (bench/scene_scale.py)
-    scene_extent_crop: float = 60.0      # m, the extent is measured within this range (or crop_radius if less)
+    scene_extent_crop: float = 60.0      # m, the extent is measured within this range, whatever crop_radius is
     min_scene_scale: float = 0.25
 
     # --- KPConv-FPN backbone (Sec. III-B, KPConv, GeoTransformer) ------------------------------
@@ -132,14 +132,6 @@ class PinNetConfig:
         return tuple(self.first_voxel * 2.0**level for level in range(self.num_levels))
 
     @property
-    def extent_radius(self) -> float:
-        """Where ``describe`` measures a scene's extent: within ``scene_extent_crop`` of the
-        sensor, or the crop if that is smaller -- two scans cropped alike (a localisation query
-        and a virtual scan of the map) then measure the same extent."""
-        crop = self.crop_radius if self.crop_radius is not None else float("inf")
-        return float(min(crop, self.scene_extent_crop))
-
-    @property
     def dense_voxel(self) -> float:
         return self.voxel_sizes[self.dense_level]
 
@@ -173,21 +165,24 @@ class PinNetConfig:
         """Copy with ``PINNET_THREADS`` / ``PINNET_CROP`` / ``PINNET_FIRST_VOXEL`` /
         ``PINNET_SCENE_SCALE`` applied."""
         env = os.environ if environ is None else environ
+        readers = {
+            "PINNET_THREADS": ("num_threads", int),
+            "PINNET_CROP": ("crop_radius", lambda v: None if v in ("none", "0", "off") else float(v)),
+            "PINNET_FIRST_VOXEL": ("first_voxel", float),
+            "PINNET_SCENE_SCALE": ("scene_scale", lambda v: v if v in ("auto", "off") else float(v)),
+        }
         changes: dict[str, Any] = {}
-        if env.get("PINNET_THREADS"):
-            changes["num_threads"] = int(env["PINNET_THREADS"])
-        if env.get("PINNET_CROP"):
-            crop = env["PINNET_CROP"].strip().lower()
-            changes["crop_radius"] = None if crop in ("none", "0", "off") else float(crop)
-        if env.get("PINNET_FIRST_VOXEL"):
-            changes["first_voxel"] = float(env["PINNET_FIRST_VOXEL"])
-        if env.get("PINNET_SCENE_SCALE"):
-            scale = env["PINNET_SCENE_SCALE"].strip().lower()
-            try:
-                changes["scene_scale"] = scale if scale in ("auto", "off") else float(scale)
-            except ValueError:
-                raise ValueError(f"PINNET_SCENE_SCALE={scale!r}: use auto, off or a factor > 0") from None
-        return self.replace(**changes) if changes else self
+        for var, (name, read) in readers.items():
+            text = env.get(var, "").strip().lower()
+            if text:
+                try:
+                    changes[name] = read(text)
+                except ValueError:
+                    raise ValueError(f"{var}={text!r} is not a valid {name}") from None
+        try:
+            return self.replace(**changes) if changes else self
+        except ValueError as exc:   # e.g. PINNET_SCENE_SCALE=0
+            raise ValueError(f"{', '.join(v for v in readers if env.get(v))}: {exc}") from None
 
 
 def _paper() -> PinNetConfig:

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from pinnet.datasets.returns import real_returns
 from pinnet.description import Description
 from pinnet.ops import Pyramid, build_pyramid, local_covariances
 
@@ -100,14 +101,13 @@ class PinNetOutput:
 def crop_scan(points: np.ndarray, crop_radius: float | None, min_range: float = 0.0) -> np.ndarray:
     """(N, 3|4+) array -> (M, 3) float32 finite points with min_range <= |p| <= crop_radius.
 
-    Points exactly at the origin always go: drivers write "no return" as (0, 0, 0) (7 % of the
-    real 32-beam pair's points), and they would all pile into one voxel."""
+    Points exactly at the origin always go (``real_returns``: a driver's "no return")."""
     arr = np.asarray(points)
     if arr.ndim != 2 or arr.shape[1] < 3:
         raise ValueError(f"points must be (N, 3) or (N, 4), got {arr.shape}")
     xyz = np.ascontiguousarray(arr[:, :3], dtype=np.float32)
     r2 = np.einsum("ij,ij->i", xyz, xyz)
-    keep = np.isfinite(r2) & (r2 > 0.0) & (r2 >= min_range * min_range)
+    keep = real_returns(xyz) & (r2 >= min_range * min_range)
     if crop_radius is not None:
         keep &= r2 <= crop_radius * crop_radius
     return xyz if keep.all() else np.ascontiguousarray(xyz[keep])
@@ -234,7 +234,7 @@ class PinNet(nn.Module):
 
     def scene_scale(self, points: np.ndarray) -> float:
         """The factor ``describe`` divides this cloud (finite points within
-        ``cfg.extent_radius``) by: 1 for scenes of training size, less for smaller ones
+        ``cfg.scene_extent_crop``) by: 1 for scenes of training size, less for smaller ones
         (``cfg.scene_scale``; scene_scale.py)."""
         cfg = self.cfg
         if cfg.scene_scale == "off":
@@ -246,12 +246,13 @@ class PinNet(nn.Module):
     def preprocess(self, points: np.ndarray) -> tuple[Tensor, float]:
         """Crop and normalise the scale as configured: (N, 3|4) numpy -> ((M, 3) float32
         tensor in network units, the scene scale s it was divided by). The extent is measured
-        within ``cfg.extent_radius`` of the sensor (60 m, as on the training scans, unless the
-        crop is smaller); a magnified small scene is cropped in network units, so it keeps the
-        distances the network knows."""
+        within ``cfg.scene_extent_crop`` of the sensor (60 m, as on the training scans, whatever
+        the crop: ``scene_extent`` was fitted there); a magnified small scene is cropped in
+        network units, so it keeps the distances the network knows."""
         cfg = self.cfg
         kept = crop_scan(points, None, cfg.min_range)
-        scale = self.scene_scale(crop_scan(kept, cfg.extent_radius))
+        auto = cfg.scene_scale == "auto"
+        scale = self.scene_scale(crop_scan(kept, cfg.scene_extent_crop) if auto else kept)
         return torch.from_numpy(crop_scan(kept if scale == 1.0 else kept / np.float32(scale), cfg.crop_radius)), scale
 
     def describe_output(self, points: np.ndarray) -> PinNetOutput:
@@ -309,7 +310,8 @@ class PinNet(nn.Module):
 
         ``config`` replaces the stored one (e.g. another crop or thread count); its
         architecture must match the weights. Without it, the stored one with the
-        ``PINNET_*`` environment overrides (``PinNetConfig.with_env``) unless ``env`` is False. Raises FileNotFoundError when there is no file.
+        ``PINNET_*`` environment overrides (``PinNetConfig.with_env``) unless ``env`` is
+        False. Raises FileNotFoundError when there is no file.
         """
         if path is None:
             path = os.environ.get("PINNET_WEIGHTS") or DEFAULT_WEIGHTS

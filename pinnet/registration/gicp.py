@@ -22,6 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 import small_gicp
 
+from pinnet.datasets.returns import real_returns
+
 
 @dataclass(frozen=True)
 class GicpConfig:
@@ -65,6 +67,9 @@ def prepare_cloud(points: np.ndarray, voxel: float = GicpConfig.voxel,
     pts = np.ascontiguousarray(np.asarray(points)[:, :3], dtype=np.float64)
     if len(pts) == 0 or not np.all(np.isfinite(pts)):
         raise ValueError("prepare_cloud needs a non-empty, finite (N, 3|4) point array")
+    pts = pts[real_returns(pts)]
+    if len(pts) == 0:
+        raise ValueError("prepare_cloud: every point is at the origin (no returns)")
     cloud, tree = small_gicp.preprocess_points(pts, downsampling_resolution=float(voxel),
                                                num_neighbors=int(num_neighbors), num_threads=int(num_threads))
     covs = np.asarray(cloud.covs())[:, :3, :3]

@@ -26,6 +26,7 @@ if TYPE_CHECKING:
 
 __all__ = ["training_scans", "describe_scans", "fit_wire_codec"]
 
+
 def training_scans(seeds: list[int], frames: int = 600, every: int = 3) -> list[np.ndarray]:
     """Scans of the given worlds: one robot each, every ``every``-th of ``frames`` frames."""
     return [scan for drive in drive_scans(seeds, frames, every) for scan in drive.scans]

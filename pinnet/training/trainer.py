@@ -62,11 +62,6 @@ LOG_FIELDS = ["step", "elapsed_s", "lr", "loss", "circle", "transform", "chamfer
 LOGGED_TERMS = LOG_FIELDS[4:10]
 
 
-def _tuples(d: dict) -> dict:
-    """A config read back from JSON/pickle: lists as the dataclass's tuples."""
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
-
-
 def _model_and_losses(cfg: TrainConfig, init: str | None = None):
     """The model (from ``init``'s weights when given) and two loss functions: the warm-up one
     (no transformation term) and the full one."""
@@ -180,7 +175,8 @@ def _train(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
         if cfg.init is None and extra.get("config", {}).get("init"):
             cfg = replace(cfg, init=extra["config"]["init"])
         theirs = extra.get("config", {}).get("augment")
-        if theirs is not None and asdict(cfg.augment) != {**asdict(AugmentConfig()), **_tuples(theirs)}:
+        if theirs is not None and AugmentConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                                   for k, v in theirs.items()}) != cfg.augment:
             raise ValueError(f"--resume: {ckpt_path} was trained with augmentation {theirs}, not "
                              f"{asdict(cfg.augment)}; resume with the same settings (e.g. --scale-augment)")
     (out / "train_config.json").write_text(json.dumps(asdict(cfg), indent=1, default=str))
