@@ -131,6 +131,13 @@ def test_a_resume_keeps_the_runs_augmentation_and_env_overrides_do_not_break_fin
     with pytest.raises(ValueError, match="augmentation"):   # forgetting --scale-augment on resume
         train(dataclasses.replace(scaled, steps=2, augment=AugmentConfig()), resume=True, progress=False)
     train(dataclasses.replace(scaled, steps=2), resume=True, progress=False)
+    # a checkpoint of a run older than scale augmentation (no "scale" recorded) resumes as "off"
+    train(_cfg(pairs_file, tmp_path / "old", 1), progress=False)
+    ckpt = tmp_path / "old" / "checkpoint.pt"
+    state = torch.load(ckpt, weights_only=False)
+    del state["extra"]["config"]["augment"]["scale"]
+    torch.save(state, ckpt)
+    assert train(_cfg(pairs_file, tmp_path / "old", 2), resume=True, progress=False)["steps"] == 2
     # describe-time overrides in the environment are not "another configuration" for --init
     monkeypatch.setenv("PINNET_SCENE_SCALE", "off")
     monkeypatch.setenv("PINNET_CROP", "10")
