@@ -233,26 +233,25 @@ class PinNet(nn.Module):
         return int(env) if env else self.cfg.num_threads
 
     def scene_scale(self, points: np.ndarray) -> float:
-        """The factor ``describe`` divides this cloud (finite points within
-        ``cfg.scene_extent_crop``) by: 1 for scenes of training size, less for smaller ones
-        (``cfg.scene_scale``; scene_scale.py)."""
+        """The factor ``describe`` divides this (N, 3|4) cloud by (``cfg.scene_scale``): with
+        "auto", 1 for scenes of training size and less for smaller ones, the extent measured
+        within ``cfg.scene_extent_crop`` of the sensor (60 m, as on the training scans, whatever
+        the crop: ``scene_extent`` was fitted there; scene_scale.py)."""
         cfg = self.cfg
         if cfg.scene_scale == "off":
             return 1.0
         if cfg.scene_scale == "auto":
-            return scene_scale_for(points, cfg.first_voxel, cfg.scene_extent, cfg.min_scene_scale)
+            return scene_scale_for(crop_scan(points, cfg.scene_extent_crop, cfg.min_range), cfg.first_voxel,
+                                   cfg.scene_extent, cfg.min_scene_scale)
         return float(cfg.scene_scale)
 
     def preprocess(self, points: np.ndarray) -> tuple[Tensor, float]:
         """Crop and normalise the scale as configured: (N, 3|4) numpy -> ((M, 3) float32
-        tensor in network units, the scene scale s it was divided by). The extent is measured
-        within ``cfg.scene_extent_crop`` of the sensor (60 m, as on the training scans, whatever
-        the crop: ``scene_extent`` was fitted there); a magnified small scene is cropped in
-        network units, so it keeps the distances the network knows."""
+        tensor in network units, the scene scale s it was divided by). A magnified small scene
+        is cropped in network units, so it keeps the distances the network knows."""
         cfg = self.cfg
         kept = crop_scan(points, None, cfg.min_range)
-        auto = cfg.scene_scale == "auto"
-        scale = self.scene_scale(crop_scan(kept, cfg.scene_extent_crop) if auto else kept)
+        scale = self.scene_scale(kept)
         return torch.from_numpy(crop_scan(kept if scale == 1.0 else kept / np.float32(scale), cfg.crop_radius)), scale
 
     def describe_output(self, points: np.ndarray) -> PinNetOutput:
