@@ -134,6 +134,10 @@ def train(
     scale_augment: str = typer.Option("1,1", "--scale-augment", help="MIN,MAX of a common scene-scale factor "
                                       "applied to both scans of a pair (beyond the paper; 1,1 = off), "
                                       "e.g. 0.5,1.1."),
+    without: list[str] = typer.Option([], "--without", help="Ablation (paper Table III): train without "
+                                      "keypoint-detection (sparse voxel points instead) or plane-embeddings "
+                                      "(Euclidean + angular only); repeatable. With --init, the full model's "
+                                      "weights are loaded into the parts that remain."),
 ) -> None:
     """Train PinNet on pairs of overlapping scans with the paper's losses and augmentation.
     Checkpoints every few minutes; --resume continues exactly where it stopped."""
@@ -145,10 +149,14 @@ def train(
         augment = AugmentConfig(scale=(lo, hi))
     except ValueError as exc:
         raise typer.BadParameter(f"--scale-augment {scale_augment!r}: {exc}") from None
-    cfg = TrainConfig(pairs=[str(p) for p in pairs], val_pairs=[str(p) for p in val_pairs], out=str(out),
-                      preset=preset, steps=steps, lr=lr, seed=seed, threads=threads,
-                      weight_transform=weight_transform, transform_warmup_steps=transform_warmup,
-                      lr_decay_every=lr_decay_every, init=None if init is None else str(init), augment=augment)
+    try:
+        cfg = TrainConfig(pairs=[str(p) for p in pairs], val_pairs=[str(p) for p in val_pairs], out=str(out),
+                          preset=preset, steps=steps, lr=lr, seed=seed, threads=threads,
+                          weight_transform=weight_transform, transform_warmup_steps=transform_warmup,
+                          lr_decay_every=lr_decay_every, init=None if init is None else str(init),
+                          augment=augment, without=tuple(without))
+    except ValueError as exc:
+        raise typer.BadParameter(f"--without: {exc}") from None
     try:
         summary = run(cfg, resume=resume)
     except (FileNotFoundError, ValueError) as exc:  # a missing pair set, checkpoint or --init file
@@ -254,6 +262,10 @@ def detect_loops(
     register_top: int = typer.Option(1, "--register-top", min=1,
                                      help="Register the N best candidates; the match is the verified one with "
                                           "the shortest translation (1: the best by d(P, Q))."),
+    loop_radius: float = typer.Option(None, "--loop-radius", min=0.0,
+                                      help="Report a loop only when a verified registration puts the match "
+                                           "within this many metres (e.g. 5, the protocol's revisit radius): "
+                                           "the first such of the --register-top candidates; none: no loop."),
     threads: int = typer.Option(2, "--threads", min=1, help="Threads for the describer."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
@@ -270,7 +282,7 @@ def detect_loops(
         cfg = DetectLoopsConfig(describer=describer, weights=None if weights is None else str(weights),
                                 threads=threads,
                                 engine=EngineConfig(exclude=exclude, k_shortlist=shortlist, register=not no_register,
-                                                    register_top=register_top))
+                                                    register_top=register_top, loop_radius=loop_radius))
         summary = run(seq, out, cfg, progress=not quiet)
     except (DescriberUnavailable, DatasetError, ValueError) as exc:
         raise _batch_failure(exc) from None

@@ -156,16 +156,54 @@ def test_register_top_takes_the_nearest_verified_candidate(revisit_sequence, fpf
     assert compared >= len(revisit_sequence.planted)
 
 
-def test_the_nearest_verified_registration_is_chosen_and_the_first_when_none_verifies():
+def test_the_nearest_verified_registration_is_chosen_or_with_a_loop_radius_the_first_verified_within_it():
     from types import SimpleNamespace
 
-    from pinnet.batch.detect_loops import _nearest_verified
+    from pinnet.batch.detect_loops import _chosen
 
     def reg(accepted: bool, shift: float):
         T = np.eye(4)
         T[:3, 3] = [shift, 0.0, 0.0]
         return SimpleNamespace(T=T, verdict=SimpleNamespace(accepted=accepted))
 
-    assert _nearest_verified([reg(True, 7.0), reg(False, 0.5), reg(True, 3.0), reg(True, 4.0)]) == 2
-    assert _nearest_verified([reg(False, 7.0), reg(False, 0.5)]) == 0
-    assert _nearest_verified([reg(True, 2.0)]) == 0
+    regs = [reg(True, 7.0), reg(False, 0.5), reg(True, 3.0), reg(True, 4.0)]
+    assert _chosen(regs, None) == 2
+    assert _chosen([reg(False, 7.0), reg(False, 0.5)], None) == 0
+    assert _chosen([reg(True, 2.0)], None) == 0
+    # with a radius: the first (best d(P, Q)) verified one inside it, not the nearest; an
+    # unverified one never, and none at all when nothing verified lies inside
+    assert _chosen(regs, 5.0) == 2 and _chosen(regs, 3.5) == 2 and _chosen(regs, 8.0) == 0
+    assert _chosen(regs, 2.0) is None
+    assert _chosen([reg(False, 0.5)], 5.0) is None
+
+
+def test_a_loop_radius_needs_registration():
+    from pinnet.batch.engine import EngineConfig
+
+    with pytest.raises(ValueError, match="loop_radius"):
+        EngineConfig(register=False, loop_radius=5.0)
+    with pytest.raises(ValueError, match="loop_radius"):
+        EngineConfig(loop_radius=0.0)
+
+
+@pytest.mark.timeout(240)
+def test_with_a_loop_radius_only_verified_loops_within_it_are_reported(revisit_sequence, tmp_path):
+    out = tmp_path / "radius.jsonl"
+    radius = 5.0
+    res = CliRunner().invoke(app, ["detect-loops", str(revisit_sequence.seq), "--out", str(out), "--describer",
+                                   "fpfh", "--exclude", str(EXCLUDE), "--quiet", "--threads", "1",
+                                   "--register-top", "2", "--loop-radius", str(radius)])
+    assert res.exit_code == 0, res.output
+    lines = {d["query"]: d for d in map(json.loads, out.read_text().splitlines())}
+    P = revisit_sequence.poses
+    for q, d in lines.items():
+        if d["match"] is None:
+            assert d["T"] is None and d["accepted"] is None and (q <= EXCLUDE or d["rejected"] in (1, 2))
+            continue
+        T = np.reshape(d["T"], (4, 4))
+        assert d["accepted"] is True and np.linalg.norm(T[:3, 3]) < radius, q
+        re, te = registration_errors(T, np.linalg.inv(P[d["match"]]) @ P[q])
+        assert re[0] < 2.0 and te[0] < 0.5, (q, d["match"], re, te)
+    for query, base in revisit_sequence.planted.items():   # the planted revisits are still found
+        assert lines[query]["match"] is not None and abs(lines[query]["match"] - base) <= 1, query
+    assert any(d["match"] is None and q > EXCLUDE for q, d in lines.items()), "nothing was left without a loop"

@@ -142,3 +142,33 @@ def test_a_resume_keeps_the_runs_augmentation_and_env_overrides_do_not_break_fin
     monkeypatch.setenv("PINNET_SCENE_SCALE", "off")
     monkeypatch.setenv("PINNET_CROP", "10")
     train(dataclasses.replace(_cfg(pairs_file, tmp_path / "tuned", 1), init=first["weights"]), progress=False)
+
+
+def test_an_ablation_trains_without_its_module_from_the_full_models_weights_and_resumes_only_as_itself(
+        pairs_file, tmp_path):
+    import dataclasses
+
+    from pinnet.model import PinNet
+
+    full = train(_cfg(pairs_file, tmp_path / "full", 1), progress=False)
+    start = PinNet.load(full["weights"]).state_dict()
+    for without, gone in (("keypoint-detection", "detector."), ("plane-embeddings", None)):
+        run = dataclasses.replace(_cfg(pairs_file, tmp_path / without, 1), init=full["weights"], lr=1e-12,
+                                  without=(without,))
+        net = PinNet.load(train(run, progress=False)["weights"])
+        switch = {"keypoint-detection": net.cfg.keypoint_detection, "plane-embeddings": net.cfg.plane_embeddings}
+        assert switch[without] is False and all(v for k, v in switch.items() if k != without)
+        own = net.state_dict()
+        assert set(own) < set(start)              # a module of the full model is left out ...
+        if gone:
+            assert any(k.startswith(gone) for k in start) and not any(k.startswith(gone) for k in own)
+        # ... and what remains starts from the full model's weights (a vanishing rate: unmoved)
+        same = [k for k in own if own[k].shape == start[k].shape and own[k].dtype.is_floating_point]
+        assert len(same) > len(own) // 2
+        assert all(torch.allclose(own[k], start[k], atol=1e-6) for k in same)
+        out = net.describe(torch.rand(3000, 3).numpy() * 20)
+        assert out.descriptors.shape[1] == net.cfg.descriptor_dim
+        with pytest.raises(ValueError, match="--without"):   # forgetting --without on resume
+            train(dataclasses.replace(run, steps=2, without=()), resume=True, progress=False)
+    with pytest.raises(ValueError, match="unknown ablation"):
+        TrainConfig(pairs=[], out=str(tmp_path / "x"), without=("saliency",))

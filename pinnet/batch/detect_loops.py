@@ -11,7 +11,10 @@ write one JSON line per query frame (DESIGN.md "Contracts"):
 * ``T``: match-from-query from the engine's registration of the best candidate
   (:mod:`pinnet.batch.engine`), whether verification accepts it or not. With
   ``EngineConfig.register_top`` = N > 1 the N best candidates by d(P, Q) are registered and
-  the match is the verified one with the shortest translation (else the first); null with
+  the match is the verified one with the shortest translation (else the first). With
+  ``EngineConfig.loop_radius`` = R the match is the first registered candidate that verifies
+  and whose registered translation is below R; when none is, the query reports no loop
+  (``match`` null, a ``rejected`` count of the candidates registered). ``T`` is null with
   ``register=False`` and always for ``scancontext`` (it estimates a yaw, not a pose).
 * ``accepted``: the engine's verification verdict on that registration (an extra field the
   contract's readers ignore); null when not registered. The place-recognition metrics use
@@ -126,7 +129,7 @@ def _local(seq, out: Path, local: LocalDescriber, cfg: EngineConfig, progress: b
                 with timer("query"):
                     cands = engine.best_matches(i, desc, cfg.register_top if cfg.register else 1)
                 cand = cands[0] if cands else None
-                T = verdict = None
+                T = verdict = rejected = None
                 error = None
                 if cands and cfg.register:
                     regs, errors = [], []
@@ -138,10 +141,14 @@ def _local(seq, out: Path, local: LocalDescriber, cfg: EngineConfig, progress: b
                             except ValueError as exc:    # e.g. that match's scan became unreadable
                                 errors.append(f"cannot register with frame {c.frame_index}: {exc}")
                     if regs:
-                        cand, reg = regs[_nearest_verified([r for _, r in regs])]
-                        T, verdict = reg.T, reg.verdict.accepted
                         registered += 1                 # queries registered, like accepted
-                        accepted += int(verdict)
+                        k = _chosen([r for _, r in regs], cfg.loop_radius)
+                        if k is None:
+                            cand, rejected = None, len(regs)
+                        else:
+                            cand, reg = regs[k]
+                            T, verdict = reg.T, reg.verdict.accepted
+                            accepted += int(verdict)
                     else:
                         error = "; ".join(errors)
                 matched += cand is not None
@@ -151,6 +158,8 @@ def _local(seq, out: Path, local: LocalDescriber, cfg: EngineConfig, progress: b
                         "T": transform_list(T), "accepted": verdict}
                 if error is not None:
                     line["error"] = error
+                if rejected is not None:
+                    line["rejected"] = rejected
                 writer.write(line)
                 if bar is not None:
                     bar.update(1)
@@ -161,10 +170,19 @@ def _local(seq, out: Path, local: LocalDescriber, cfg: EngineConfig, progress: b
                     ("describe", "query", "register"))
 
 
-def _nearest_verified(regs: list) -> int:  # noqa: ANN001 - list[Registered]
-    """Index of the verified registration with the shortest translation; 0 when none verifies."""
+def _chosen(regs: list, loop_radius: float | None) -> int | None:  # noqa: ANN001 - list[Registered]
+    """Index of the registration a query reports (best d(P, Q) first in ``regs``).
+
+    Without a radius: the verified one with the shortest translation, 0 when none verifies.
+    With one: the first verified one whose translation is below it, None when there is none.
+    """
+    def shift(k: int) -> float:
+        return float(np.linalg.norm(regs[k].T[:3, 3]))
+
     ok = [k for k, r in enumerate(regs) if r.verdict.accepted]
-    return min(ok, key=lambda k: float(np.linalg.norm(regs[k].T[:3, 3]))) if ok else 0
+    if loop_radius is not None:
+        return next((k for k in ok if shift(k) < loop_radius), None)
+    return min(ok, key=shift) if ok else 0
 
 
 def _skip(writer: JsonLinesWriter, frame: int, why: str, bar) -> None:  # noqa: ANN001

@@ -66,6 +66,14 @@ class EngineConfig:
     # whose registered translation is shortest -- the nearest view of the place, so the
     # most overlap -- or, when none verifies, the first. 1: the paper's top-1 only.
     register_top: int = 1
+    # A place is "the same" when the engine's own verified registration puts the match within
+    # this many metres of the query (the revisit radius of the place-recognition protocol, 5 m
+    # in the paper's KITTI evaluation). When set, the match is the first of the registered
+    # candidates (best d(P, Q) first) that verifies *and* lies within it, and a query with
+    # none reports no loop -- instead of a verified view of the same street 5-15 m along, or
+    # an unverified guess. Rule and candidate count (register_top 4) chosen on validation
+    # world 111 (bench/loop_candidates.py; docs/RESULTS.md). None: the rule above.
+    loop_radius: float | None = None
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
     verification: VerificationConfig | None = None   # None: VerificationConfig.for_describer(describer)
     cloud_cache: int = 16           # prepared clouds kept (LRU) for repeated matches
@@ -74,6 +82,8 @@ class EngineConfig:
     def __post_init__(self) -> None:
         if self.exclude < 0 or self.k_shortlist < 1 or self.cloud_cache < 1 or self.register_top < 1:
             raise ValueError("exclude must be >= 0, k_shortlist, register_top and cloud_cache >= 1")
+        if self.loop_radius is not None and not (self.loop_radius > 0 and self.register):
+            raise ValueError("loop_radius must be > 0 and needs registration (it is the registered distance)")
 
 
 def database_config(max_keypoints: int, config: EngineConfig = EngineConfig()) -> DatabaseConfig:

@@ -4,6 +4,7 @@ step, random generators), written atomically so a session killed mid-write loses
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -28,13 +29,18 @@ def save_checkpoint(path: Path, *, model: torch.nn.Module, optimizer: torch.opti
 
 
 def load_checkpoint(path: Path, *, model: torch.nn.Module, optimizer: torch.optim.Optimizer,
-                    scheduler: Any, rng: np.random.Generator) -> tuple[int, dict]:
+                    scheduler: Any, rng: np.random.Generator,
+                    check: Callable[[dict], None] | None = None) -> tuple[int, dict]:
+    """Restore a run's state; ``check`` sees the checkpoint's ``extra`` first (and may raise),
+    so a run of another kind is refused with its reason, not with a state-dict mismatch."""
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as exc:  # torch raises several types for a damaged file
         raise ValueError(f"{path}: cannot read checkpoint ({exc})") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise ValueError(f"{path}: not a PinNet training checkpoint")
+    if check is not None:
+        check(state.get("extra", {}))
     model.load_state_dict(state["model"])
     optimizer.load_state_dict(state["optimizer"])
     scheduler.load_state_dict(state["scheduler"])

@@ -55,7 +55,18 @@ class TrainConfig:
     # Fine-tuning: start from these network weights (a PinNet checkpoint such as best.pt or
     # the shipped file) with a fresh optimiser at step 0; None trains from the seed's init.
     init: str | None = None
+    # Ablations of the paper's Table III (ABLATIONS): parts of the network left out.
+    without: tuple[str, ...] = ()
 
+    def __post_init__(self) -> None:
+        unknown = [w for w in self.without if w not in ABLATIONS]
+        if unknown:
+            raise ValueError(f"unknown ablation {', '.join(unknown)}; choose from {', '.join(ABLATIONS)}")
+        self.without = tuple(sorted(set(self.without)))
+
+
+# --without NAME -> the PinNetConfig switch it turns off (paper Table III)
+ABLATIONS = {"keypoint-detection": "keypoint_detection", "plane-embeddings": "plane_embeddings"}
 
 LOG_FIELDS = ["step", "elapsed_s", "lr", "loss", "circle", "transform", "chamfer", "num_positives",
               "rotation_error_deg", "translation_error_m", "val_loss", "val_corr_inliers"]
@@ -68,21 +79,51 @@ def _model_and_losses(cfg: TrainConfig, init: str | None = None):
     from pinnet.model import PinNet, PinNetConfig
     from pinnet.training.losses import LossConfig, pinnet_loss
 
-    model = PinNet.from_config(PinNetConfig.preset(cfg.preset), seed=cfg.seed)
+    switches = {ABLATIONS[w]: False for w in cfg.without}
+    model = PinNet.from_config(PinNetConfig.preset(cfg.preset).replace(**switches), seed=cfg.seed)
     if init is not None:
         start = PinNet.load(Path(init), env=False)   # FileNotFoundError / ValueError name the file
         # every setting, not only the parameter shapes (voxel, crop, embedding betas), must be
-        # the preset's; the thread count is a runtime choice
-        theirs = start.cfg.replace(num_threads=model.cfg.num_threads).to_dict()
+        # the preset's; the thread count is a runtime choice, the ablation switches are ours
+        theirs = start.cfg.replace(num_threads=model.cfg.num_threads, **switches).to_dict()
         if theirs != model.cfg.to_dict():
             differ = sorted(k for k in theirs if theirs[k] != model.cfg.to_dict().get(k))
             raise ValueError(f"--init {init}: weights of another configuration than the {cfg.preset!r} preset "
                              f"(differs in {', '.join(differ[:6])})")
-        model.load_state_dict(start.state_dict())
+        _load_init(model, start.state_dict(), init, bool(cfg.without))
     full = LossConfig(weight_circle=cfg.weight_circle, weight_transform=cfg.weight_transform,
                       weight_chamfer=cfg.weight_chamfer)
     warm = replace(full, weight_transform=0.0)
     return model, (lambda a, b, T: pinnet_loss(a, b, T, warm)), (lambda a, b, T: pinnet_loss(a, b, T, full))
+
+
+def _check_resume(cfg: TrainConfig, theirs: dict, ckpt_path: Path) -> None:
+    """A resume continues the same run: the same ablation and augmentation as the checkpoint's
+    (older checkpoints record neither an ablation nor a scale: they were without both)."""
+    without = tuple(theirs.get("without", ()))
+    if without != cfg.without:
+        raise ValueError(f"--resume: {ckpt_path} was trained without {list(without) or 'nothing'}, not "
+                         f"without {list(cfg.without) or 'nothing'}; resume with the same --without")
+    augment = theirs.get("augment")
+    if augment is not None and AugmentConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                                for k, v in augment.items()}) != cfg.augment:
+        raise ValueError(f"--resume: {ckpt_path} was trained with augmentation {augment}, not "
+                         f"{asdict(cfg.augment)}; resume with the same settings (e.g. --scale-augment)")
+
+
+def _load_init(model, state: dict, init: str, ablated: bool) -> None:
+    """Load ``init``'s weights into ``model``. An ablated model lacks modules of the full one
+    (the keypoint detector, the plane-embedding projections), whose weights are left out, and
+    a layer whose input width the ablation changes (the transformer's input projection when
+    the voxel features are not as wide as keypoint features) keeps its fresh initialisation;
+    without an ablation every parameter must come from ``init``."""
+    own = model.state_dict()
+    fresh = sorted(k for k in own if k not in state or state[k].shape != own[k].shape)
+    if fresh and not ablated:
+        raise ValueError(f"--init {init}: no weights of the right shape for {', '.join(fresh[:4])}")
+    if fresh:
+        print(f"--init {init}: freshly initialised for the ablation: {', '.join(fresh)}", file=sys.stderr)
+    model.load_state_dict({k: (own[k] if k in fresh else state[k]) for k in own})
 
 
 def _forward_pair(model, pair, generator=None):
@@ -170,15 +211,11 @@ def _train(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
     if resume:
         if not ckpt_path.is_file():
             raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
-        step, extra = load_checkpoint(ckpt_path, model=model, optimizer=opt, scheduler=sched, rng=rng)
+        step, extra = load_checkpoint(ckpt_path, model=model, optimizer=opt, scheduler=sched, rng=rng,
+                                      check=lambda extra: _check_resume(cfg, extra.get("config", {}), ckpt_path))
         elapsed0 = float(extra.get("elapsed_s", 0.0))
         if cfg.init is None and extra.get("config", {}).get("init"):
             cfg = replace(cfg, init=extra["config"]["init"])
-        theirs = extra.get("config", {}).get("augment")
-        if theirs is not None and AugmentConfig(**{k: tuple(v) if isinstance(v, list) else v
-                                                   for k, v in theirs.items()}) != cfg.augment:
-            raise ValueError(f"--resume: {ckpt_path} was trained with augmentation {theirs}, not "
-                             f"{asdict(cfg.augment)}; resume with the same settings (e.g. --scale-augment)")
     (out / "train_config.json").write_text(json.dumps(asdict(cfg), indent=1, default=str))
 
     log_path = out / "train_log.csv"
