@@ -109,12 +109,16 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--cache", type=Path, default=None, help="JSON of the registered candidates (reused)")
     args = ap.parse_args()
-    if args.cache is not None and args.cache.is_file():
-        queries = json.loads(args.cache.read_text())
+    made_with = {"sequence": str(args.sequence.resolve()), "weights": args.weights, "top": args.top}
+    cached = json.loads(args.cache.read_text()) if args.cache is not None and args.cache.is_file() else None
+    if cached is not None and cached.get("made_with") != made_with:
+        raise SystemExit(f"{args.cache} was collected with {cached.get('made_with')}, not {made_with}")
+    if cached is not None:
+        queries = cached["queries"]
     else:
         queries = collect(args.sequence, args.weights, args.top, args.threads)
         if args.cache is not None:
-            args.cache.write_text(json.dumps(queries))
+            args.cache.write_text(json.dumps({"made_with": made_with, "queries": queries}))
     poses = ground_truth_poses(args.sequence)
     top = max((len(q["candidates"]) for q in queries), default=0)
     ns = [n for n in (1, 2, 4, 8, 16) if n <= top]

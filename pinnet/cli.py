@@ -262,7 +262,7 @@ def detect_loops(
     register_top: int = typer.Option(1, "--register-top", min=1,
                                      help="Register the N best candidates; the match is the verified one with "
                                           "the shortest translation (1: the best by d(P, Q))."),
-    loop_radius: float = typer.Option(None, "--loop-radius", min=0.0,
+    loop_radius: float | None = typer.Option(None, "--loop-radius", min=0.0,
                                       help="Report a loop only when a verified registration puts the match "
                                            "within this many metres (e.g. 5, the protocol's revisit radius): "
                                            "the first such of the --register-top candidates; none: no loop."),

@@ -207,3 +207,33 @@ def test_with_a_loop_radius_only_verified_loops_within_it_are_reported(revisit_s
     for query, base in revisit_sequence.planted.items():   # the planted revisits are still found
         assert lines[query]["match"] is not None and abs(lines[query]["match"] - base) <= 1, query
     assert any(d["match"] is None and q > EXCLUDE for q, d in lines.items()), "nothing was left without a loop"
+
+
+@pytest.mark.timeout(240)
+def test_with_a_loop_radius_a_query_whose_registrations_all_fail_reports_no_loop(revisit_sequence, tmp_path,
+                                                                                monkeypatch):
+    from pinnet.batch.detect_loops import DetectLoopsConfig, detect_loops
+    from pinnet.batch.engine import EngineConfig, LoopEngine
+
+    folder = tmp_path / "scans"
+    folder.mkdir()
+    for k in range(8):
+        (folder / f"{k:06d}.bin").symlink_to(revisit_sequence.seq / "velodyne" / f"{k:06d}.bin")
+
+    def unreadable(*_args, **_kwargs):  # the match's scan vanished from the disk mid-run
+        raise ValueError("scan gone")
+
+    monkeypatch.setattr(LoopEngine, "register", unreadable)
+    for radius in (None, 5.0):
+        out = tmp_path / f"r{radius}.jsonl"
+        cfg = DetectLoopsConfig(describer="fpfh", threads=1,
+                                engine=EngineConfig(exclude=3, register_top=2, loop_radius=radius))
+        detect_loops(folder, out, cfg, progress=False)
+        lines = [json.loads(line) for line in out.read_text().splitlines()]
+        for d in lines[4:]:
+            assert d["T"] is None and d["accepted"] is None and "scan gone" in d["error"]
+            # without a radius the best candidate by d(P, Q) is still the answer; with one,
+            # nothing verified lies within it, so there is no loop
+            assert (d["match"] is None) == (radius is not None) and "rejected" not in d
+    with pytest.raises(ValueError, match="scancontext"):
+        DetectLoopsConfig(describer="scancontext", engine=EngineConfig(loop_radius=5.0))

@@ -14,7 +14,8 @@ write one JSON line per query frame (DESIGN.md "Contracts"):
   the match is the verified one with the shortest translation (else the first). With
   ``EngineConfig.loop_radius`` = R the match is the first registered candidate that verifies
   and whose registered translation is below R; when none is, the query reports no loop
-  (``match`` null, a ``rejected`` count of the candidates registered). ``T`` is null with
+  (``match``, ``T`` and ``accepted`` null, a ``rejected`` count of the candidates
+  registered); so is a query none of whose candidates could be registered. ``T`` is null with
   ``register=False`` and always for ``scancontext`` (it estimates a yaw, not a pose).
 * ``accepted``: the engine's verification verdict on that registration (an extra field the
   contract's readers ignore); null when not registered. The place-recognition metrics use
@@ -59,6 +60,8 @@ class DetectLoopsConfig:
     def __post_init__(self) -> None:
         if self.describer not in DETECT_METHODS:
             raise ValueError(f"unknown describer {self.describer!r}; choose one of {', '.join(DETECT_METHODS)}")
+        if self.describer == "scancontext" and self.engine.loop_radius is not None:
+            raise ValueError("a loop radius needs registered candidates; scancontext estimates a yaw, not a pose")
 
 
 @dataclass
@@ -68,7 +71,7 @@ class DetectLoopsSummary:
     frames: int
     matched: int                     # queries with a match
     registered: int
-    accepted: int
+    accepted: int                    # queries whose reported registration verified (with a loop radius: loops reported)
     timings_ms: dict[str, dict[str, float]]   # per stage: load, describe, query, register
     per_scan_ms: float               # mean describe + query + register per frame (no disk I/O)
     wall_s: float
@@ -149,7 +152,9 @@ def _local(seq, out: Path, local: LocalDescriber, cfg: EngineConfig, progress: b
                             cand, reg = regs[k]
                             T, verdict = reg.T, reg.verdict.accepted
                             accepted += int(verdict)
-                    else:
+                    elif cfg.loop_radius is not None:   # nothing registered: nothing verified to report
+                        cand = None
+                    if errors:
                         error = "; ".join(errors)
                 matched += cand is not None
                 engine.add(i, desc)
