@@ -71,8 +71,9 @@ class EngineConfig:
     # in the paper's KITTI evaluation). When set, the match is the first of the registered
     # candidates (best d(P, Q) first) that verifies *and* lies within it, and a query with
     # none reports no loop -- instead of a verified view of the same street 5-15 m along, or
-    # an unverified guess. Rule and candidate count (register_top 4) chosen on validation
-    # world 111 (bench/loop_candidates.py; docs/RESULTS.md). None: the rule above.
+    # an unverified guess. The rule was chosen on validation worlds 111 and 100
+    # (bench/loop_candidates.py; docs/RESULTS.md), best with register_top 8 (4 costs half the
+    # registrations for a little less recall on opposite-direction revisits). None: the rule above.
     loop_radius: float | None = None
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
     verification: VerificationConfig | None = None   # None: VerificationConfig.for_describer(describer)
