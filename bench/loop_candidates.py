@@ -41,6 +41,7 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable without installing
 
 from pinnet.batch.describers import make_describer  # noqa: E402
+from pinnet.batch.detect_loops import choose_registration  # noqa: E402
 from pinnet.batch.engine import EngineConfig, LoopEngine  # noqa: E402
 from pinnet.batch.scans import ground_truth_poses, open_scans  # noqa: E402
 from pinnet.evaluation.place_recognition import precision_recall_curve, previous_frames  # noqa: E402
@@ -75,20 +76,18 @@ def collect(seq: Path, weights: str | None, top: int, threads: int) -> list[dict
 
 
 def pick(cands: list[dict], rule: str, n: int) -> dict | None:
-    """The candidate ``rule`` reports among the first ``n`` (module docstring), or None."""
+    """The candidate ``rule`` reports among the first ``n`` (module docstring), or None; the
+    two engine rules are the engine's own function."""
     cands = cands[:n]
     if not cands:
         return None
     if rule == "first":
         return cands[0]
-    if rule == "nearest-verified":
-        ok = [c for c in cands if c["accepted"]]
-        return min(ok, key=lambda c: c["translation"]) if ok else cands[0]
-    if rule == "verified-within":
-        return next((c for c in cands if c["accepted"] and c["translation"] < RADIUS), None)
     if rule == "within":
         return next((c for c in cands if c["translation"] < RADIUS), None)
-    raise ValueError(rule)
+    radius = {"nearest-verified": None, "verified-within": RADIUS}[rule]
+    k = choose_registration([c["translation"] for c in cands], [c["accepted"] for c in cands], radius)
+    return None if k is None else cands[k]
 
 
 def score(queries: list[dict], poses: np.ndarray, rule: str, n: int) -> tuple[float, float]:

@@ -157,24 +157,20 @@ def test_register_top_takes_the_nearest_verified_candidate(revisit_sequence, fpf
 
 
 def test_the_nearest_verified_registration_is_chosen_or_with_a_loop_radius_the_first_verified_within_it():
-    from types import SimpleNamespace
+    from pinnet.batch.detect_loops import choose_registration
 
-    from pinnet.batch.detect_loops import _chosen
+    def choose(regs, radius):   # regs: (accepted, translation length), best d(P, Q) first
+        return choose_registration([t for _, t in regs], [a for a, _ in regs], radius)
 
-    def reg(accepted: bool, shift: float):
-        T = np.eye(4)
-        T[:3, 3] = [shift, 0.0, 0.0]
-        return SimpleNamespace(T=T, verdict=SimpleNamespace(accepted=accepted))
-
-    regs = [reg(True, 7.0), reg(False, 0.5), reg(True, 3.0), reg(True, 4.0)]
-    assert _chosen(regs, None) == 2
-    assert _chosen([reg(False, 7.0), reg(False, 0.5)], None) == 0
-    assert _chosen([reg(True, 2.0)], None) == 0
+    regs = [(True, 7.0), (False, 0.5), (True, 3.0), (True, 4.0)]
+    assert choose(regs, None) == 2
+    assert choose([(False, 7.0), (False, 0.5)], None) == 0
+    assert choose([(True, 2.0)], None) == 0
     # with a radius: the first (best d(P, Q)) verified one inside it, not the nearest; an
     # unverified one never, and none at all when nothing verified lies inside
-    assert _chosen(regs, 5.0) == 2 and _chosen(regs, 3.5) == 2 and _chosen(regs, 8.0) == 0
-    assert _chosen(regs, 2.0) is None
-    assert _chosen([reg(False, 0.5)], 5.0) is None
+    assert choose(regs, 5.0) == 2 and choose(regs, 3.5) == 2 and choose(regs, 8.0) == 0
+    assert choose(regs, 2.0) is None
+    assert choose([(False, 0.5)], 5.0) is None
 
 
 def test_a_loop_radius_needs_registration():

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from os import PathLike
 from pathlib import Path
@@ -45,7 +46,7 @@ from pinnet.batch.jsonl import JsonLinesWriter, finite_or_none, transform_list
 from pinnet.batch.scans import open_scans
 from pinnet.batch.timing import StageTimer
 
-__all__ = ["DETECT_METHODS", "DetectLoopsConfig", "DetectLoopsSummary", "detect_loops"]
+__all__ = ["DETECT_METHODS", "DetectLoopsConfig", "DetectLoopsSummary", "choose_registration", "detect_loops"]
 
 DETECT_METHODS = ("pinnet", "fpfh", "scancontext")
 
@@ -145,7 +146,8 @@ def _local(seq, out: Path, local: LocalDescriber, cfg: EngineConfig, progress: b
                                 errors.append(f"cannot register with frame {c.frame_index}: {exc}")
                     if regs:
                         registered += 1                 # queries registered, like accepted
-                        k = _chosen([r for _, r in regs], cfg.loop_radius)
+                        k = choose_registration([float(np.linalg.norm(r.T[:3, 3])) for _, r in regs],
+                                                [bool(r.verdict.accepted) for _, r in regs], cfg.loop_radius)
                         if k is None:
                             cand, rejected = None, len(regs)
                         else:
@@ -175,19 +177,18 @@ def _local(seq, out: Path, local: LocalDescriber, cfg: EngineConfig, progress: b
                     ("describe", "query", "register"))
 
 
-def _chosen(regs: list, loop_radius: float | None) -> int | None:  # noqa: ANN001 - list[Registered]
-    """Index of the registration a query reports (best d(P, Q) first in ``regs``).
+def choose_registration(shifts: Sequence[float], accepted: Sequence[bool],
+                        loop_radius: float | None) -> int | None:
+    """Which of a query's registered candidates it reports (best d(P, Q) first), from each
+    registration's translation length and verdict (bench/loop_candidates.py scores the same rule).
 
     Without a radius: the verified one with the shortest translation, 0 when none verifies.
     With one: the first verified one whose translation is below it, None when there is none.
     """
-    def shift(k: int) -> float:
-        return float(np.linalg.norm(regs[k].T[:3, 3]))
-
-    ok = [k for k, r in enumerate(regs) if r.verdict.accepted]
+    ok = [k for k, a in enumerate(accepted) if a]
     if loop_radius is not None:
-        return next((k for k in ok if shift(k) < loop_radius), None)
-    return min(ok, key=shift) if ok else 0
+        return next((k for k in ok if shifts[k] < loop_radius), None)
+    return min(ok, key=lambda k: shifts[k]) if ok else 0
 
 
 def _skip(writer: JsonLinesWriter, frame: int, why: str, bar) -> None:  # noqa: ANN001
