@@ -19,6 +19,11 @@ d(P, Q). Rules, over the first n candidates:
 * ``within``: the first candidate whose registered translation is below the radius,
   verified or not; none when there is none.
 
+``--shortlists 16,64,1000`` also asks whether lost revisits are the global-key shortlist's
+fault or d(P, Q)'s: for each shortlist length, the share of revisit queries whose best-ranked
+frame, or any of the ``--top`` best, truly lies within the radius (descriptions only, no
+registration).
+
 The radius of the last two is the protocol's revisit radius (5 m): it is the definition of a
 place, not a tuned threshold. Only GT poses of SEQ are read to score the rules, never to pick.
 Choose on validation worlds (100-199), report on held-out ones (bench/place_recognition.py).
@@ -44,7 +49,12 @@ from pinnet.batch.describers import make_describer  # noqa: E402
 from pinnet.batch.detect_loops import choose_registration  # noqa: E402
 from pinnet.batch.engine import EngineConfig, LoopEngine  # noqa: E402
 from pinnet.batch.scans import ground_truth_poses, open_scans  # noqa: E402
-from pinnet.evaluation.place_recognition import precision_recall_curve, previous_frames  # noqa: E402
+from pinnet.evaluation.place_recognition import (  # noqa: E402
+    positions_from_poses,
+    precision_recall_curve,
+    previous_frames,
+    revisit_positives,
+)
 
 EXCLUDE = 50
 RADIUS = 5.0   # the protocol's revisit radius (DESIGN.md "Metrics")
@@ -99,6 +109,61 @@ def score(queries: list[dict], poses: np.ndarray, rule: str, n: int) -> tuple[fl
     return curve.f1max, curve.ap
 
 
+def shortlist_depth(seq: Path, weights: str | None, top: int, threads: int, shortlists: list[int],
+                    poses: np.ndarray) -> dict[int, tuple[float, float]]:
+    """Per shortlist length: (share of revisit queries whose best frame by d(P, Q) is truly
+    within the radius, share with one among the ``top`` best)."""
+    from pinnet.progress import progress_bar
+
+    scans = open_scans(seq)
+    describer = make_describer("pinnet", weights, threads)
+    with progress_bar(len(scans), "describing", "scan") as bar:
+        descriptions = []
+        for i in range(len(scans)):
+            descriptions.append(describer.describe(scans[i]))
+            bar.update(1)
+    revisit = revisit_positives(poses, searchable=previous_frames(EXCLUDE), radius=RADIUS)
+    pos = positions_from_poses(poses)
+    out = {}
+    for k in shortlists:
+        engine = LoopEngine(describer.dim, describer.max_keypoints,
+                            EngineConfig(exclude=EXCLUDE, k_shortlist=k, register=False), describer.name)
+        first, any_ = [], []
+        for i, desc in enumerate(descriptions):
+            if revisit[i]:
+                near = [np.linalg.norm(pos[c.frame_index] - pos[i]) < RADIUS for c in engine.best_matches(i, desc, top)]
+                first.append(bool(near) and near[0])
+                any_.append(any(near))
+            engine.add(i, desc)
+        out[k] = (float(np.mean(first)), float(np.mean(any_)))
+    return out
+
+
+def misses(queries: list[dict], poses: np.ndarray, n: int) -> dict[str, int]:
+    """Where the revisit queries go under ``verified-within`` of ``n``: found (a reported
+    loop within the radius), or lost at *retrieval* (no candidate truly within the radius among
+    the n best by d(P, Q)), at *verification* (one there, none of those accepted) or at
+    *registration* (one accepted, but registered at or beyond the radius)."""
+    q = np.array([x["query"] for x in queries])
+    revisit = revisit_positives(poses, q, searchable=previous_frames(EXCLUDE), radius=RADIUS)
+    pos = positions_from_poses(poses)
+    out = {"revisits": int(revisit.sum()), "found": 0, "retrieval": 0, "verification": 0, "registration": 0}
+    for x, is_revisit in zip(queries, revisit):
+        if not is_revisit:
+            continue
+        near = [c for c in x["candidates"][:n] if np.linalg.norm(pos[c["frame"]] - pos[x["query"]]) < RADIUS]
+        picked = pick(x["candidates"], "verified-within", n)
+        if picked is not None and np.linalg.norm(pos[picked["frame"]] - pos[x["query"]]) < RADIUS:
+            out["found"] += 1
+        elif not near:
+            out["retrieval"] += 1
+        elif not any(c["accepted"] for c in near):
+            out["verification"] += 1
+        else:
+            out["registration"] += 1
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
@@ -107,6 +172,8 @@ def main() -> None:
     ap.add_argument("--top", type=int, default=8, help="candidates registered per query")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--cache", type=Path, default=None, help="JSON of the registered candidates (reused)")
+    ap.add_argument("--shortlists", default=None,
+                    help="comma-separated global-key shortlist lengths to compare (e.g. 16,64,1000)")
     args = ap.parse_args()
     made_with = {"sequence": str(args.sequence.resolve()), "weights": args.weights, "top": args.top}
     cached = json.loads(args.cache.read_text()) if args.cache is not None and args.cache.is_file() else None
@@ -126,6 +193,17 @@ def main() -> None:
     for rule in ("first", "nearest-verified", "verified-within", "within"):
         cells = "".join("  {:.3f} / {:.3f}   ".format(*score(queries, poses, rule, n)) for n in ns)
         print(f"{rule:18s}{cells}")
+    print("revisit queries under verified-within (found / lost at retrieval, verification, registration):")
+    for n in ns:
+        m = misses(queries, poses, n)
+        print(f"  n={n:<2d} {m['revisits']} revisits: {m['found']} found / {m['retrieval']} / {m['verification']} / "
+              f"{m['registration']}")
+    if args.shortlists:
+        depth = shortlist_depth(args.sequence, args.weights, args.top, args.threads,
+                                [int(k) for k in args.shortlists.split(",")], poses)
+        print(f"revisit queries with a frame within {RADIUS:g} m: best-ranked / among the {args.top} best by d(P, Q)")
+        for k, (first, any_) in depth.items():
+            print(f"  shortlist {k:<5d} {first:.3f} / {any_:.3f}")
 
 
 if __name__ == "__main__":

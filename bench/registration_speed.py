@@ -193,6 +193,8 @@ def section_compare(sim_pairs, describer, cfg, title: str, pinnet=None, only_pin
     }
     if pinnet is not None:
         methods["PinNet + mutual + clique + GICP (default)"] = (pinnet, cfg)
+        methods["PinNet + mutual + clique or RANSAC, better GICP kept"] = (
+            pinnet, replace(cfg, second_robust=RobustConfig(method="ransac")))
         methods["PinNet + top-s + SVD + GICP (paper's plain pipeline)"] = (pinnet, RegistrationConfig.paper())
     gts = np.array([p.T_gt for p in sim_pairs])
     print(f"\n## 3. Simulated loop pairs: {title}\n")

@@ -35,7 +35,7 @@ import numpy as np  # noqa: E402
 
 from pinnet.evaluation import registration_errors  # noqa: E402
 from pinnet.model import PinNet  # noqa: E402
-from pinnet.model.pinnet import crop_scan  # noqa: E402
+from pinnet.model.pinnet import DEFAULT_WEIGHTS, crop_scan  # noqa: E402
 from pinnet.model.scene_scale import scene_extent  # noqa: E402
 from pinnet.registration import RegistrationConfig, coarse_align  # noqa: E402
 from pinnet.registration.kabsch import kabsch  # noqa: E402
@@ -104,6 +104,9 @@ def main() -> None:
     p.add_argument("--pairs-per-world", type=int, default=8)
     p.add_argument("--shrink", default="1.0,0.7,0.5,0.35", help="scene size factors k")
     p.add_argument("--out", default=None, help="write the results as JSON here")
+    p.add_argument("--write", default=None, metavar="CHECKPOINT",
+                   help="write --weights with the chosen scene-scale setting in its config to this file "
+                        "(how the shipped checkpoint got its scene_extent)")
     a = p.parse_args()
     train, val = parse_seeds(a.train_seeds), parse_seeds(a.val_seeds)
     if not set(train) <= set(TRAIN_SEEDS) or not set(val) <= set(VALIDATION_SEEDS):
@@ -140,6 +143,22 @@ def main() -> None:
     if a.out:
         Path(a.out).write_text(json.dumps({"training_extent_percentiles": pct, "scans": len(ext),
                                            "pairs": len(pairs), "rows": rows, "chosen": chosen}, indent=2))
+    if a.write:
+        write_choice(a.weights, candidates[chosen], chosen, Path(a.write))
+
+
+def write_choice(weights: str | None, choice, name: str, out: Path) -> None:
+    """The checkpoint ``weights`` again, its stored config (no environment overrides) carrying
+    the chosen ``scene_scale`` / ``scene_extent``, its meta kept with the choice added."""
+    import torch
+
+    stored = PinNet.load(weights, env=False)
+    net = PinNet(stored.cfg.replace(scene_scale=choice.scene_scale, scene_extent=choice.scene_extent)).eval()
+    net.load_state_dict(stored.state_dict())
+    src = weights or os.environ.get("PINNET_WEIGHTS") or DEFAULT_WEIGHTS
+    meta = torch.load(src, map_location="cpu", weights_only=True).get("meta", {})
+    net.save(out, **{**meta, "scene_scale_choice": f"bench/scene_scale.py: {name}"})
+    print(f"wrote {out} with scene_scale={choice.scene_scale!r}, scene_extent={choice.scene_extent}")
 
 
 if __name__ == "__main__":

@@ -39,3 +39,27 @@ def test_real_pair_with_random_yaw_and_shift_registers_within_10cm_1deg(pair, tr
     re, te = registration_errors(r.T, T_ref @ np.linalg.inv(A))
     assert te[0] < 0.10 and re[0] < 1.0, (np.degrees(np.arctan2(A[1, 0], A[0, 0])), re, te)
     assert verify(r).accepted
+
+
+def test_a_second_robust_step_keeps_whichever_refined_pose_overlaps_more(pair):
+    from dataclasses import replace
+
+    from pinnet.registration import RegistrationConfig
+    from pinnet.registration.robust import RobustConfig
+
+    src, tgt_desc, tgt_cloud, T_ref, describer = pair
+    A = random_offset(np.random.default_rng(7))
+    moved = src.copy()
+    moved[:, :3] = src[:, :3] @ A[:3, :3].T + A[:3, 3]
+    desc, cloud = describer.describe(moved), prepare_cloud(moved)
+    T_true = T_ref @ np.linalg.inv(A)
+    # a first robust step that cannot work (a 0.1 mm consistency bound), the default as second
+    plain = RegistrationConfig(robust=RobustConfig(inlier_threshold=1e-4))
+    first = register(desc, tgt_desc, cloud, tgt_cloud, plain)
+    assert registration_errors(first.T, T_true)[1][0] > 1.0
+    both = register(desc, tgt_desc, cloud, tgt_cloud, replace(plain, second_robust=RobustConfig()))
+    re, te = registration_errors(both.T, T_true)
+    assert te[0] < 0.10 and re[0] < 1.0 and both.inlier_ratio > first.inlier_ratio
+    # and the kept result is the second one's, not a mixture
+    second = register(desc, tgt_desc, cloud, tgt_cloud, RegistrationConfig())
+    np.testing.assert_allclose(both.T, second.T, atol=1e-9)

@@ -48,6 +48,28 @@ def test_training_writes_weights_that_load_for_inference(pairs_file, tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_a_run_stopped_by_hand_leaves_the_weights_at_the_stop(pairs_file, tmp_path, monkeypatch):
+    from pinnet.model import PinNet
+    from pinnet.training import trainer
+
+    real, calls = trainer.augment_pair, []
+
+    def ctrl_c_on_the_third_step(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt    # what Ctrl-C, or SIGTERM through the trainer's handler, raises
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(trainer, "augment_pair", ctrl_c_on_the_third_step)
+    with pytest.raises(KeyboardInterrupt):
+        train(_cfg(pairs_file, tmp_path / "run", 10), progress=False)
+    stopped = torch.load(tmp_path / "run" / "pinnet.pt", weights_only=True)
+    ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    assert 0 < stopped["meta"]["step"] == ckpt["step"] < 10
+    assert all(torch.equal(stopped["state_dict"][k], ckpt["model"][k]) for k in ckpt["model"])
+    assert PinNet.load(tmp_path / "run" / "pinnet.pt").cfg.descriptor_dim == 32
+
+
 def test_the_best_validated_weights_are_kept_apart_and_survive_a_resume(pairs_file, tmp_path):
     import json
 

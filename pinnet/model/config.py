@@ -41,7 +41,11 @@ class PinNetConfig:
     # the training worlds (extent < scene_extent m) by up to 1 / min_scene_scale; "off" or a
     # fixed factor s (the cloud is divided by s) instead.
     scene_scale: Literal["auto", "off"] | float = "auto"
-    scene_extent: float = 16.5           # m, 5th percentile of the training scans' extent (bench/scene_scale.py)
+    # m; chosen per weights by bench/scene_scale.py's rule and stored in the checkpoint: the
+    # shipped weights (scale-augmented) carry 20.6, the training scans' median; 16.5 (their 5th
+    # percentile) is what the un-augmented cpu-b weights were given, and what a checkpoint
+    # without the field gets.
+    scene_extent: float = 16.5
     scene_extent_crop: float = 60.0      # m, the extent is measured within this range, whatever crop_radius is
     min_scene_scale: float = 0.25
 

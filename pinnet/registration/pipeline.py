@@ -7,7 +7,7 @@ the GICP correction) and a calibrated information matrix.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -29,6 +29,11 @@ class RegistrationConfig:
     gicp: GicpConfig = field(default_factory=GicpConfig)
     inlier_radius: float = 0.5                 # m, for RegistrationResult.inlier_ratio
     calibration: InformationCalibration = DEFAULT_CALIBRATION
+    # A second robust step on the same correspondences (e.g. RobustConfig(method="ransac")):
+    # both coarse poses are refined and the result whose GICP pose leaves more of the source's
+    # structure on the target (``inlier_ratio``) is kept. Ours, off by default: on sparse
+    # 16-beam pairs the clique and RANSAC fail on different pairs (docs/BENCHMARKS.md).
+    second_robust: RobustConfig | None = None
 
     @classmethod
     def paper(cls) -> "RegistrationConfig":
@@ -87,4 +92,10 @@ def refine(coarse: CoarseAlignment, source_cloud: PreparedCloud, target_cloud: P
 def register(source: Description, target: Description, source_cloud: PreparedCloud, target_cloud: PreparedCloud,
              config: RegistrationConfig = RegistrationConfig()) -> RegistrationResult:
     """Register a candidate pair: ``T`` maps source points into the target frame."""
-    return refine(coarse_align(source, target, config), source_cloud, target_cloud, config)
+    coarse = coarse_align(source, target, config)
+    result = refine(coarse, source_cloud, target_cloud, config)
+    if config.second_robust is None:
+        return result
+    other = refine(coarse_from_matches(source, target, coarse.matches, replace(config, robust=config.second_robust)),
+                   source_cloud, target_cloud, config)
+    return other if other.inlier_ratio > result.inlier_ratio else result

@@ -72,15 +72,16 @@ class VerificationConfig:
 #: keeps a few hundred keypoints, FPFH a thousand), so one describer's thresholds do not fit another.
 TUNED: dict[str, VerificationConfig] = {
     "fpfh": VerificationConfig(),
-    # The shipped PinNet weights (pinnet/weights/pinnet-cpu.pt, training step 6250), chosen by
-    # the same three rules under the shipped covariance calibration: ``python -m
-    # pinnet.registration.tuning collect --describer pinnet --seeds 100-114`` then ``fit`` on
-    # worlds 100-109 with ``--default-calibration`` (HDL-64; 135 loop pairs, 190 wrong
-    # candidates): 96.3 % of the loops accepted, 99.5 % of the wrong candidates rejected (the
-    # one accepted is > 30 m apart but registered correctly), 0 wrong poses accepted. On worlds
-    # 110-114 (not used for choosing): 97.8 % of 45 loops accepted, 100 % of 80 wrong rejected.
-    # Retune whenever the weights change.
-    "pinnet": VerificationConfig(min_inlier_ratio=0.39, max_gicp_error=76.0, min_correspondence_inliers=9),
+    # The shipped PinNet weights (pinnet/weights/pinnet-cpu.pt: run scale-a step 2271, scene
+    # extent 20.6 m), chosen by the same three rules under the shipped covariance calibration:
+    # ``python -m pinnet.registration.tuning collect --describer pinnet --seeds 100-114``, then
+    # ``fit`` on worlds 100-109 with ``--default-calibration`` (HDL-64; 135 loop pairs, 190 wrong
+    # candidates): 95.6 % of the loops accepted, 98.9 % of the wrong candidates rejected, 0 wrong
+    # poses accepted -- the 2 "wrong" ones accepted are scans 30 and 35 m apart that registered
+    # correctly (TE <= 3 mm, 64-65 % structure overlap): real overlaps the > 30 m label calls
+    # wrong. On worlds 110-114 (not used for choosing): 100 % of 45 loops accepted, 100 % of 80
+    # wrong rejected. Retune whenever the weights change (docs/TRAINING.md, "Shipped weights").
+    "pinnet": VerificationConfig(min_inlier_ratio=0.36, max_gicp_error=120.0, min_correspondence_inliers=10),
 }
 
 

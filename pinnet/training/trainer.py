@@ -299,7 +299,9 @@ def _train(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
             bar.close()
         checkpoint()  # also on Ctrl-C: nothing trained is lost
         log_file.close()
-    model.save(out / "pinnet.pt")
+        # the weights at the stop too, so a run stopped by hand (how CPU runs end) leaves
+        # inference weights next to its checkpoint
+        model.save(out / "pinnet.pt", step=step, run=out.name)
     summary = {"steps": step, "wall_s": round(elapsed(), 1), "final": last_row,
                "weights": str(out / "pinnet.pt"), "pairs": len(train_set),
                "val_pairs": len(val_set) if val_set is not None else 0}
