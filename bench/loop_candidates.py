@@ -135,26 +135,28 @@ def shortlist_depth(seq: Path, weights: str | None, top: int, threads: int, shor
                 first.append(bool(near) and near[0])
                 any_.append(any(near))
             engine.add(i, desc)
-        out[k] = (float(np.mean(first)), float(np.mean(any_)))
+        out[k] = (float(np.mean(first)), float(np.mean(any_))) if first else (float("nan"), float("nan"))
     return out
 
 
 def misses(queries: list[dict], poses: np.ndarray, n: int) -> dict[str, int]:
     """Where the revisit queries go under ``verified-within`` of ``n``: found (a reported
-    loop within the radius), or lost at *retrieval* (no candidate truly within the radius among
-    the n best by d(P, Q)), at *verification* (one there, none of those accepted) or at
-    *registration* (one accepted, but registered at or beyond the radius)."""
+    loop within the radius); a *wrong pick* (a loop reported, but truly farther); or no loop,
+    lost at *retrieval* (no candidate truly within the radius among the n best by d(P, Q)),
+    at *verification* (one there, none of those accepted) or at *registration* (one accepted,
+    but registered at or beyond the radius)."""
     q = np.array([x["query"] for x in queries])
     revisit = revisit_positives(poses, q, searchable=previous_frames(EXCLUDE), radius=RADIUS)
     pos = positions_from_poses(poses)
-    out = {"revisits": int(revisit.sum()), "found": 0, "retrieval": 0, "verification": 0, "registration": 0}
+    out = {"revisits": int(revisit.sum()), "found": 0, "wrong pick": 0, "retrieval": 0, "verification": 0,
+           "registration": 0}
     for x, is_revisit in zip(queries, revisit):
         if not is_revisit:
             continue
         near = [c for c in x["candidates"][:n] if np.linalg.norm(pos[c["frame"]] - pos[x["query"]]) < RADIUS]
         picked = pick(x["candidates"], "verified-within", n)
-        if picked is not None and np.linalg.norm(pos[picked["frame"]] - pos[x["query"]]) < RADIUS:
-            out["found"] += 1
+        if picked is not None:
+            out["found" if np.linalg.norm(pos[picked["frame"]] - pos[x["query"]]) < RADIUS else "wrong pick"] += 1
         elif not near:
             out["retrieval"] += 1
         elif not any(c["accepted"] for c in near):
@@ -193,11 +195,12 @@ def main() -> None:
     for rule in ("first", "nearest-verified", "verified-within", "within"):
         cells = "".join("  {:.3f} / {:.3f}   ".format(*score(queries, poses, rule, n)) for n in ns)
         print(f"{rule:18s}{cells}")
-    print("revisit queries under verified-within (found / lost at retrieval, verification, registration):")
+    print("revisit queries under verified-within (found, wrong pick / no loop: lost at retrieval, verification, "
+          "registration):")
     for n in ns:
         m = misses(queries, poses, n)
-        print(f"  n={n:<2d} {m['revisits']} revisits: {m['found']} found / {m['retrieval']} / {m['verification']} / "
-              f"{m['registration']}")
+        print(f"  n={n:<2d} {m['revisits']} revisits: {m['found']} found, {m['wrong pick']} wrong / {m['retrieval']} / "
+              f"{m['verification']} / {m['registration']}")
     if args.shortlists:
         depth = shortlist_depth(args.sequence, args.weights, args.top, args.threads,
                                 [int(k) for k in args.shortlists.split(",")], poses)

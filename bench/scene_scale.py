@@ -106,13 +106,13 @@ def main() -> None:
     p.add_argument("--out", default=None, help="write the results as JSON here")
     p.add_argument("--write", default=None, metavar="CHECKPOINT",
                    help="write --weights with the chosen scene-scale setting in its config to this file "
-                        "(how the shipped checkpoint got its scene_extent)")
+                        "(the shipped checkpoint's content is made this way)")
     a = p.parse_args()
     train, val = parse_seeds(a.train_seeds), parse_seeds(a.val_seeds)
     if not set(train) <= set(TRAIN_SEEDS) or not set(val) <= set(VALIDATION_SEEDS):
         sys.exit("--train-seeds must be training worlds (0-99) and --val-seeds validation worlds (100-199)")
     t0 = time.perf_counter()
-    base = PinNet.load(a.weights)
+    base = PinNet.load(a.weights, env=False)   # measure what --write would store, not env overrides
     ext = training_extents(base, train, a.frames, a.every)
     pct = {q: float(np.percentile(ext, q)) for q in PERCENTILES}
     print(f"training scene extent over {len(ext)} scans (m): " +

@@ -63,3 +63,7 @@ def test_a_second_robust_step_keeps_whichever_refined_pose_overlaps_more(pair):
     # and the kept result is the second one's, not a mixture
     second = register(desc, tgt_desc, cloud, tgt_cloud, RegistrationConfig())
     np.testing.assert_allclose(both.T, second.T, atol=1e-9)
+    # the mirror case: a broken second step leaves the working first one's result
+    kept = register(desc, tgt_desc, cloud, tgt_cloud, RegistrationConfig(second_robust=plain.robust))
+    np.testing.assert_allclose(kept.T, second.T, atol=1e-9)
+    assert kept.num_correspondence_inliers == second.num_correspondence_inliers

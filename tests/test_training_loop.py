@@ -54,13 +54,13 @@ def test_a_run_stopped_by_hand_leaves_the_weights_at_the_stop(pairs_file, tmp_pa
 
     real, calls = trainer.augment_pair, []
 
-    def ctrl_c_on_the_third_step(*args, **kwargs):
+    def ctrl_c_on_the_third_call(*args, **kwargs):   # two training steps, then mid-validation
         calls.append(1)
         if len(calls) == 3:
             raise KeyboardInterrupt    # what Ctrl-C, or SIGTERM through the trainer's handler, raises
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(trainer, "augment_pair", ctrl_c_on_the_third_step)
+    monkeypatch.setattr(trainer, "augment_pair", ctrl_c_on_the_third_call)
     with pytest.raises(KeyboardInterrupt):
         train(_cfg(pairs_file, tmp_path / "run", 10), progress=False)
     stopped = torch.load(tmp_path / "run" / "pinnet.pt", weights_only=True)
@@ -164,6 +164,23 @@ def test_a_resume_keeps_the_runs_augmentation_and_env_overrides_do_not_break_fin
     monkeypatch.setenv("PINNET_SCENE_SCALE", "off")
     monkeypatch.setenv("PINNET_CROP", "10")
     train(dataclasses.replace(_cfg(pairs_file, tmp_path / "tuned", 1), init=first["weights"]), progress=False)
+
+
+def test_fine_tuning_weights_with_their_own_scene_extent_keeps_it(pairs_file, tmp_path):
+    """The shipped checkpoint carries the scene extent chosen for it (bench/scene_scale.py),
+    not the preset's: --init must accept it and the fine-tune starts from it."""
+    import dataclasses
+
+    from pinnet.model import PinNet
+
+    first = train(_cfg(pairs_file, tmp_path / "first", 1), progress=False)
+    net = PinNet.load(first["weights"], env=False)
+    chosen = PinNet(net.cfg.replace(scene_extent=net.cfg.scene_extent + 4.1))
+    chosen.load_state_dict(net.state_dict())
+    chosen.save(tmp_path / "chosen.pt")
+    tuned = train(dataclasses.replace(_cfg(pairs_file, tmp_path / "tuned", 1), init=str(tmp_path / "chosen.pt")),
+                  progress=False)
+    assert PinNet.load(tuned["weights"], env=False).cfg.scene_extent == pytest.approx(net.cfg.scene_extent + 4.1)
 
 
 def test_an_ablation_trains_without_its_module_from_the_full_models_weights_and_resumes_only_as_itself(

@@ -32,7 +32,9 @@ class RegistrationConfig:
     # A second robust step on the same correspondences (e.g. RobustConfig(method="ransac")):
     # both coarse poses are refined and the result whose GICP pose leaves more of the source's
     # structure on the target (``inlier_ratio``) is kept. Ours, off by default: on sparse
-    # 16-beam pairs the clique and RANSAC fail on different pairs (docs/BENCHMARKS.md).
+    # 16-beam pairs the clique and RANSAC fail on different pairs (docs/BENCHMARKS.md). Only
+    # ``register`` honours it (detect-loops' engine, the benches); register-pairs, the map
+    # server, tuning and localisation refine the one coarse pose they build themselves.
     second_robust: RobustConfig | None = None
 
     @classmethod
@@ -98,4 +100,15 @@ def register(source: Description, target: Description, source_cloud: PreparedClo
         return result
     other = refine(coarse_from_matches(source, target, coarse.matches, replace(config, robust=config.second_robust)),
                    source_cloud, target_cloud, config)
-    return other if other.inlier_ratio > result.inlier_ratio else result
+    return _better(result, other, config.inlier_radius)
+
+
+def _better(first: RegistrationResult, second: RegistrationResult, radius: float) -> RegistrationResult:
+    """Of two refinements of one pair: when GICP took both to the same pose, the one whose
+    coarse step kept more consistent correspondences (what verification counts); otherwise the
+    pose that leaves more source structure on the target. Ties keep the first."""
+    D = invert(first.T) @ second.T
+    angle = np.arccos(np.clip((np.trace(D[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))
+    if np.linalg.norm(D[:3, 3]) < radius and angle < np.radians(1.0):
+        return second if second.num_correspondence_inliers > first.num_correspondence_inliers else first
+    return second if second.inlier_ratio > first.inlier_ratio else first

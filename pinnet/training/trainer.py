@@ -73,6 +73,9 @@ LOG_FIELDS = ["step", "elapsed_s", "lr", "loss", "circle", "transform", "chamfer
 LOGGED_TERMS = LOG_FIELDS[4:10]
 
 
+SCENE_SETTINGS = ("scene_scale", "scene_extent", "scene_extent_crop", "min_scene_scale")
+
+
 def _model_and_losses(cfg: TrainConfig, init: str | None = None):
     """The model (from ``init``'s weights when given) and two loss functions: the warm-up one
     (no transformation term) and the full one."""
@@ -80,11 +83,14 @@ def _model_and_losses(cfg: TrainConfig, init: str | None = None):
     from pinnet.training.losses import LossConfig, pinnet_loss
 
     switches = {ABLATIONS[w]: False for w in cfg.without}
-    model = PinNet.from_config(PinNetConfig.preset(cfg.preset).replace(**switches), seed=cfg.seed)
-    if init is not None:
-        start = PinNet.load(Path(init), env=False)   # FileNotFoundError / ValueError name the file
-        # every setting, not only the parameter shapes (voxel, crop, embedding betas), must be
-        # the preset's; the thread count is a runtime choice, the ablation switches are ours
+    start = PinNet.load(Path(init), env=False) if init is not None else None   # errors name the file
+    # describe-time scene-scale settings are chosen per weights (bench/scene_scale.py), not part
+    # of the preset: a fine-tune starts from its init's and should have them chosen again
+    scene = {k: getattr(start.cfg, k) for k in SCENE_SETTINGS} if start is not None else {}
+    model = PinNet.from_config(PinNetConfig.preset(cfg.preset).replace(**switches, **scene), seed=cfg.seed)
+    if start is not None:
+        # every other setting, not only the parameter shapes (voxel, crop, embedding betas), must
+        # be the preset's; the thread count is a runtime choice, the ablation switches are ours
         theirs = start.cfg.replace(num_threads=model.cfg.num_threads, **switches).to_dict()
         if theirs != model.cfg.to_dict():
             differ = sorted(k for k in theirs if theirs[k] != model.cfg.to_dict().get(k))
