@@ -144,15 +144,15 @@ def main() -> None:
         Path(a.out).write_text(json.dumps({"training_extent_percentiles": pct, "scans": len(ext),
                                            "pairs": len(pairs), "rows": rows, "chosen": chosen}, indent=2))
     if a.write:
-        write_choice(a.weights, candidates[chosen], chosen, Path(a.write))
+        write_choice(base, a.weights, candidates[chosen], chosen, Path(a.write))
 
 
-def write_choice(weights: str | None, choice, name: str, out: Path) -> None:
-    """The checkpoint ``weights`` again, its stored config (no environment overrides) carrying
-    the chosen ``scene_scale`` / ``scene_extent``, its meta kept with the choice added."""
+def write_choice(stored: PinNet, weights: str | None, choice, name: str, out: Path) -> None:
+    """The checkpoint ``weights`` (loaded as ``stored``, without environment overrides) again,
+    its config carrying the chosen ``scene_scale`` / ``scene_extent``, its meta kept with the
+    choice added."""
     import torch
 
-    stored = PinNet.load(weights, env=False)
     net = PinNet(stored.cfg.replace(scene_scale=choice.scene_scale, scene_extent=choice.scene_extent)).eval()
     net.load_state_dict(stored.state_dict())
     src = weights or os.environ.get("PINNET_WEIGHTS") or DEFAULT_WEIGHTS

@@ -181,6 +181,9 @@ def test_fine_tuning_weights_with_their_own_scene_extent_keeps_it(pairs_file, tm
     tuned = train(dataclasses.replace(_cfg(pairs_file, tmp_path / "tuned", 1), init=str(tmp_path / "chosen.pt")),
                   progress=False)
     assert PinNet.load(tuned["weights"], env=False).cfg.scene_extent == pytest.approx(net.cfg.scene_extent + 4.1)
+    # and across a resume, which rebuilds the network from the preset without reading --init
+    resumed = train(_cfg(pairs_file, tmp_path / "tuned", 2), resume=True, progress=False)
+    assert PinNet.load(resumed["weights"], env=False).cfg.scene_extent == pytest.approx(net.cfg.scene_extent + 4.1)
 
 
 def test_an_ablation_trains_without_its_module_from_the_full_models_weights_and_resumes_only_as_itself(

@@ -18,7 +18,7 @@ from .information import DEFAULT_CALIBRATION, InformationCalibration
 from .matching import DEFAULT_S, Matches, MatchMode, match_descriptors
 from .results import RegistrationResult
 from .robust import RobustConfig, RobustFit, robust_fit
-from .se3 import invert, se3_log
+from .se3 import invert, se3_log, so3_log
 
 
 @dataclass(frozen=True)
@@ -108,7 +108,6 @@ def _better(first: RegistrationResult, second: RegistrationResult, radius: float
     coarse step kept more consistent correspondences (what verification counts); otherwise the
     pose that leaves more source structure on the target. Ties keep the first."""
     D = invert(first.T) @ second.T
-    angle = np.arccos(np.clip((np.trace(D[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))
-    if np.linalg.norm(D[:3, 3]) < radius and angle < np.radians(1.0):
+    if np.linalg.norm(D[:3, 3]) < radius and np.linalg.norm(so3_log(D[:3, :3])) < np.radians(1.0):
         return second if second.num_correspondence_inliers > first.num_correspondence_inliers else first
     return second if second.inlier_ratio > first.inlier_ratio else first

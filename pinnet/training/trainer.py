@@ -85,7 +85,8 @@ def _model_and_losses(cfg: TrainConfig, init: str | None = None):
     switches = {ABLATIONS[w]: False for w in cfg.without}
     start = PinNet.load(Path(init), env=False) if init is not None else None   # errors name the file
     # describe-time scene-scale settings are chosen per weights (bench/scene_scale.py), not part
-    # of the preset: a fine-tune starts from its init's and should have them chosen again
+    # of the preset: a fine-tune keeps its init's (the checkpoint carries them across resumes)
+    # and should have them chosen again
     scene = {k: getattr(start.cfg, k) for k in SCENE_SETTINGS} if start is not None else {}
     model = PinNet.from_config(PinNetConfig.preset(cfg.preset).replace(**switches, **scene), seed=cfg.seed)
     if start is not None:
@@ -220,6 +221,8 @@ def _train(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
         step, extra = load_checkpoint(ckpt_path, model=model, optimizer=opt, scheduler=sched, rng=rng,
                                       check=lambda extra: _check_resume(cfg, extra.get("config", {}), ckpt_path))
         elapsed0 = float(extra.get("elapsed_s", 0.0))
+        if extra.get("scene"):      # the init's scene-scale settings, which the preset does not hold
+            model.cfg = model.cfg.replace(**extra["scene"])
         if cfg.init is None and extra.get("config", {}).get("init"):
             cfg = replace(cfg, init=extra["config"]["init"])
     (out / "train_config.json").write_text(json.dumps(asdict(cfg), indent=1, default=str))
@@ -247,7 +250,8 @@ def _train(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
 
     def checkpoint() -> None:
         save_checkpoint(ckpt_path, model=model, optimizer=opt, scheduler=sched, step=step, rng=rng,
-                        extra={"elapsed_s": elapsed(), "config": asdict(cfg)})
+                        extra={"elapsed_s": elapsed(), "config": asdict(cfg),
+                               "scene": {k: getattr(model.cfg, k) for k in SCENE_SETTINGS}})
         log_file.flush()
         _plot(log_path, out / "train_curves.png")
 
