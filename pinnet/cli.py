@@ -134,6 +134,9 @@ def train(
     scale_augment: str = typer.Option("1,1", "--scale-augment", help="MIN,MAX of a common scene-scale factor "
                                       "applied to both scans of a pair (beyond the paper; 1,1 = off), "
                                       "e.g. 0.5,1.1."),
+    self_pairs: float = typer.Option(0.0, "--self-pairs", min=0.0, max=1.0,
+                                     help="Share of steps that pair a scan with its own independently "
+                                          "augmented copy (beyond the paper; trains yaw invariance)."),
     without: list[str] = typer.Option([], "--without", help="Ablation (paper Table III): train without "
                                       "keypoint-detection (sparse voxel points instead) or plane-embeddings "
                                       "(Euclidean + angular only); repeatable. With --init, the full model's "
@@ -154,7 +157,7 @@ def train(
                           preset=preset, steps=steps, lr=lr, seed=seed, threads=threads,
                           weight_transform=weight_transform, transform_warmup_steps=transform_warmup,
                           lr_decay_every=lr_decay_every, init=None if init is None else str(init),
-                          augment=augment, without=tuple(without))
+                          augment=augment, without=tuple(without), self_pair_fraction=self_pairs)
     except ValueError as exc:
         raise typer.BadParameter(f"--without: {exc}") from None
     try:

@@ -214,3 +214,34 @@ def test_an_ablation_trains_without_its_module_from_the_full_models_weights_and_
             train(dataclasses.replace(run, steps=2, without=()), resume=True, progress=False)
     with pytest.raises(ValueError, match="unknown ablation"):
         TrainConfig(pairs=[], out=str(tmp_path / "x"), without=("saliency",))
+
+
+def test_self_pairs_pair_a_scan_with_its_own_copy_and_cost_nothing_when_off(pairs_file, tmp_path):
+    """With --self-pairs 1 every drawn pair is one scan against itself under independent
+    augmentations, so the ground truth maps one copy onto the other to within the jitter;
+    with the option off the draws are exactly the paper's pairs (the same random stream)."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    from pinnet.training.augment import augment_pair
+    from pinnet.training.pairs import PairSet
+    from pinnet.training.trainer import draw_pair
+
+    pairs = PairSet.load(pairs_file)
+    off = _cfg(pairs_file, tmp_path, 1)
+    a, b = np.random.default_rng(5), np.random.default_rng(5)
+    drawn = draw_pair(pairs, a, off)
+    paper = augment_pair(*pairs.pair(int(b.integers(len(pairs)))), b, off.augment)
+    assert np.array_equal(drawn.source, paper.source) and np.array_equal(drawn.T_target_source, paper.T_target_source)
+    assert a.random() == b.random()
+
+    def gap(pair) -> float:
+        moved = pair.source[:, :3] @ pair.T_target_source[:3, :3].T + pair.T_target_source[:3, 3]
+        return float(np.median(cKDTree(pair.target[:, :3]).query(moved)[0]))
+
+    rng = np.random.default_rng(0)
+    selfish = TrainConfig(**{**off.__dict__, "self_pair_fraction": 1.0})
+    assert all(gap(draw_pair(pairs, rng, selfish)) < 0.05 for _ in range(3))
+    assert np.median([gap(draw_pair(pairs, rng, off)) for _ in range(6)]) > 0.05
+    with pytest.raises(ValueError, match="self_pair_fraction"):
+        TrainConfig(**{**off.__dict__, "self_pair_fraction": 1.5})

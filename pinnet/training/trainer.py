@@ -52,6 +52,11 @@ class TrainConfig:
     weight_chamfer: float = 1.0
     transform_warmup_steps: int = 2000
     augment: AugmentConfig = field(default_factory=AugmentConfig)
+    # Beyond the paper: this share of the steps pairs a scan with itself (each copy augmented
+    # independently), so only the yaw, the voxel grid's cut, dropout and jitter differ. The
+    # shipped descriptors keep ~70 % of their top-256 matches when a scan is turned by 30 deg
+    # (bench/yaw_invariance.py); self-pairs train that invariance directly.
+    self_pair_fraction: float = 0.0
     # Fine-tuning: start from these network weights (a PinNet checkpoint such as best.pt or
     # the shipped file) with a fresh optimiser at step 0; None trains from the seed's init.
     init: str | None = None
@@ -63,6 +68,8 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"unknown ablation {', '.join(unknown)}; choose from {', '.join(ABLATIONS)}")
         self.without = tuple(sorted(set(self.without)))
+        if not 0.0 <= self.self_pair_fraction <= 1.0:
+            raise ValueError(f"self_pair_fraction must be in [0, 1], got {self.self_pair_fraction}")
 
 
 # --without NAME -> the PinNetConfig switch it turns off (paper Table III)
@@ -131,6 +138,16 @@ def _load_init(model, state: dict, init: str, ablated: bool) -> None:
     if fresh:
         print(f"--init {init}: freshly initialised for the ablation: {', '.join(fresh)}", file=sys.stderr)
     model.load_state_dict({k: (own[k] if k in fresh else state[k]) for k in own})
+
+
+def draw_pair(train_set: PairSet, rng: np.random.Generator, cfg: TrainConfig):
+    """One training pair, augmented: a random pair of the set or, for a share
+    ``cfg.self_pair_fraction`` of the draws, its source scan against itself. Nothing extra is
+    drawn when self-pairs are off, so runs from before the option resume exactly."""
+    source, target, T = train_set.pair(int(rng.integers(len(train_set))))
+    if cfg.self_pair_fraction > 0.0 and rng.random() < cfg.self_pair_fraction:
+        target, T = source, np.eye(4)
+    return augment_pair(source, target, T, rng, cfg.augment)
 
 
 def _forward_pair(model, pair, generator=None):
@@ -265,8 +282,7 @@ def _train(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
                       "val_corr_inliers": v_inl})
     try:
         while step < cfg.steps:
-            q = int(rng.integers(len(train_set)))
-            pair = augment_pair(*train_set.pair(q), rng, cfg.augment)
+            pair = draw_pair(train_set, rng, cfg)
             # the random dilation draws from a generator seeded by our numpy stream, so a
             # resumed run repeats exactly what an uninterrupted one would have done
             gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
