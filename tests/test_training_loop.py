@@ -245,3 +245,11 @@ def test_self_pairs_pair_a_scan_with_its_own_copy_and_cost_nothing_when_off(pair
     assert np.median([gap(draw_pair(pairs, rng, off)) for _ in range(6)]) > 0.05
     with pytest.raises(ValueError, match="self_pair_fraction"):
         TrainConfig(**{**off.__dict__, "self_pair_fraction": 1.5})
+    # a resume continues the same run: forgetting --self-pairs is refused, not silently mixed
+    import dataclasses
+
+    some = dataclasses.replace(_cfg(pairs_file, tmp_path / "selfish", 1), self_pair_fraction=0.5)
+    train(some, progress=False)
+    with pytest.raises(ValueError, match="self-pairs"):
+        train(dataclasses.replace(some, steps=2, self_pair_fraction=0.0), resume=True, progress=False)
+    assert train(dataclasses.replace(some, steps=2), resume=True, progress=False)["steps"] == 2

@@ -123,6 +123,9 @@ def _check_resume(cfg: TrainConfig, theirs: dict, ckpt_path: Path) -> None:
                                                 for k, v in augment.items()}) != cfg.augment:
         raise ValueError(f"--resume: {ckpt_path} was trained with augmentation {augment}, not "
                          f"{asdict(cfg.augment)}; resume with the same settings (e.g. --scale-augment)")
+    if float(theirs.get("self_pair_fraction", 0.0)) != cfg.self_pair_fraction:
+        raise ValueError(f"--resume: {ckpt_path} was trained with --self-pairs {theirs.get('self_pair_fraction', 0.0)}, "
+                         f"not {cfg.self_pair_fraction}; resume with the same setting")
 
 
 def _load_init(model, state: dict, init: str, ablated: bool) -> None:
