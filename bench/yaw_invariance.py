@@ -80,7 +80,8 @@ def main() -> None:
     print("| yaw (deg) | " + " | ".join(f"{y:g}" for y in yaws) + " | mean |")
     print("|---|" + "---|" * (len(yaws) + 1))
     print("| mean | " + " | ".join(f"{v:.3f}" for v in rows.mean(0)) + f" | **{rows.mean():.3f}** |")
-    print("| worst scan | " + " | ".join(f"{v:.3f}" for v in rows.min(0)) + f" | {rows.min(1).mean():.3f} |")
+    print("| worst scan at each yaw | " + " | ".join(f"{v:.3f}" for v in rows.min(0)) + f" | {rows.mean(1).min():.3f} "
+          "(the worst scan's mean) |")
 
 
 if __name__ == "__main__":

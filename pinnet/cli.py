@@ -159,7 +159,7 @@ def train(
                           lr_decay_every=lr_decay_every, init=None if init is None else str(init),
                           augment=augment, without=tuple(without), self_pair_fraction=self_pairs)
     except ValueError as exc:
-        raise typer.BadParameter(f"--without: {exc}") from None
+        raise typer.BadParameter(str(exc)) from None
     try:
         summary = run(cfg, resume=resume)
     except (FileNotFoundError, ValueError) as exc:  # a missing pair set, checkpoint or --init file

@@ -53,9 +53,9 @@ class TrainConfig:
     transform_warmup_steps: int = 2000
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     # Beyond the paper: this share of the steps pairs a scan with itself (each copy augmented
-    # independently), so only the yaw, the voxel grid's cut, dropout and jitter differ. The
-    # shipped descriptors keep ~70 % of their top-256 matches when a scan is turned by 30 deg
-    # (bench/yaw_invariance.py); self-pairs train that invariance directly.
+    # independently), so only the pose (yaw, roll / pitch, shift), the voxel grid's cut, dropout
+    # and jitter differ. The shipped descriptors keep ~79 % of their top-256 matches against a
+    # turned copy of a real scan (bench/yaw_invariance.py); self-pairs train that directly.
     self_pair_fraction: float = 0.0
     # Fine-tuning: start from these network weights (a PinNet checkpoint such as best.pt or
     # the shipped file) with a fresh optimiser at step 0; None trains from the seed's init.
@@ -112,8 +112,8 @@ def _model_and_losses(cfg: TrainConfig, init: str | None = None):
 
 
 def _check_resume(cfg: TrainConfig, theirs: dict, ckpt_path: Path) -> None:
-    """A resume continues the same run: the same ablation and augmentation as the checkpoint's
-    (older checkpoints record neither an ablation nor a scale: they were without both)."""
+    """A resume continues the same run: the same ablation, augmentation and self-pair share as
+    the checkpoint's (older checkpoints record none of them: they were without all three)."""
     without = tuple(theirs.get("without", ()))
     if without != cfg.without:
         raise ValueError(f"--resume: {ckpt_path} was trained without {list(without) or 'nothing'}, not "
