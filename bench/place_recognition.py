@@ -116,10 +116,10 @@ def simulated(work: Path, spec: dict) -> Path:
 # ---- methods -----------------------------------------------------------------------------------
 
 def run_engine(method: str, seq: Path, out: Path, describer, register: bool,  # noqa: ANN001
-               register_top: int = 1, loop_radius: float | None = None) -> dict:
+               register_top: int = 1, loop_radius: float | None = None, track_loops: int = 0) -> dict:
     cfg = DetectLoopsConfig(describer=method, engine=EngineConfig(exclude=EXCLUDE, register=register,
                                                                   register_top=register_top,
-                                                                  loop_radius=loop_radius))
+                                                                  loop_radius=loop_radius, track_loops=track_loops))
     s = detect_loops(seq, out, cfg, describer=describer)
     return {"ms_per_scan": s.per_scan_ms, "stages_ms": {k: v["median"] for k, v in s.timings_ms.items()},
             "accepted": s.accepted, "registered": s.registered}
@@ -215,6 +215,8 @@ def main() -> None:
                     "(the verified one with the shortest translation is the match)")
     ap.add_argument("--loop-radius", type=float, default=None, help="engine: report a loop only when a verified "
                     "registration puts the match within this many metres (EngineConfig.loop_radius)")
+    ap.add_argument("--track-loops", type=int, default=0, help="engine: after a verified loop to frame m, a "
+                    "query none of whose candidates verifies also tries frames m-W..m+W (EngineConfig.track_loops)")
     args = ap.parse_args()
     if args.frames < 600:
         log(f"note: --frames {args.frames} < 600, shorter than the benchmark's protocol")
@@ -263,7 +265,7 @@ def main() -> None:
                 per[name] = run_mapclosures(seq, out, mc)
             else:
                 per[name] = run_engine(name, seq, out, describers[name], not args.no_register, args.register_top,
-                                       args.loop_radius)
+                                       args.loop_radius, args.track_loops)
             files.append(out)
             names.append(name)
             if name in ("fpfh", "pinnet") and not args.no_register:
@@ -297,7 +299,8 @@ def main() -> None:
                      "ms_per_scan": float(np.mean([r["ms_per_scan"] for r in rows]))}
     report = {"protocol": {"exclude": EXCLUDE, "radius_m": 5.0, "split": "evaluation (world seeds 200-299)",
                            "frames": args.frames, "register": not args.no_register, "threads": args.threads,
-                           "register_top": args.register_top, "loop_radius": args.loop_radius},
+                           "register_top": args.register_top, "loop_radius": args.loop_radius,
+                           "track_loops": args.track_loops},
               "sequences": seq_reports, "methods": agg, "wall_s": round(time.perf_counter() - t_start, 1)}
     table = markdown(report)
     print(table)

@@ -269,6 +269,10 @@ def detect_loops(
                                       help="Report a loop only when a verified registration puts the match "
                                            "within this many metres (e.g. 5, the protocol's revisit radius): "
                                            "the first such of the --register-top candidates; none: no loop."),
+    track_loops: int = typer.Option(0, "--track-loops", min=0,
+                                    help="When the previous frame reported a verified loop to frame m and no "
+                                         "candidate of this one verifies, also register the stored frames "
+                                         "m-W..m+W (beyond the paper; 0: off)."),
     threads: int = typer.Option(2, "--threads", min=1, help="Threads for the describer."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
@@ -285,7 +289,8 @@ def detect_loops(
         cfg = DetectLoopsConfig(describer=describer, weights=None if weights is None else str(weights),
                                 threads=threads,
                                 engine=EngineConfig(exclude=exclude, k_shortlist=shortlist, register=not no_register,
-                                                    register_top=register_top, loop_radius=loop_radius))
+                                                    register_top=register_top, loop_radius=loop_radius,
+                                                    track_loops=track_loops))
         summary = run(seq, out, cfg, progress=not quiet)
     except (DescriberUnavailable, DatasetError, ValueError) as exc:
         raise _batch_failure(exc) from None

@@ -233,3 +233,47 @@ def test_with_a_loop_radius_a_query_whose_registrations_all_fail_reports_no_loop
             assert (d["match"] is None) == (radius is not None) and "rejected" not in d
     with pytest.raises(ValueError, match="scancontext"):
         DetectLoopsConfig(describer="scancontext", engine=EngineConfig(loop_radius=5.0))
+
+
+@pytest.mark.timeout(240)
+def test_loop_tracking_recovers_a_revisit_retrieval_misses_right_after_a_found_one(revisit_sequence, tmp_path,
+                                                                                 monkeypatch):
+    """Frames 10-12 re-drive frames 2-4; retrieval is made to miss frame 11's revisit. Without
+    tracking it reports no loop; with --track-loops the previous query's verified loop (10 -> 2)
+    leads to frame 3, registered and verified. A query after one without a loop tracks nothing."""
+    from pinnet.batch.detect_loops import DetectLoopsConfig, detect_loops
+    from pinnet.batch.engine import EngineConfig, LoopEngine
+
+    folder = tmp_path / "scans"
+    folder.mkdir()
+    order = [*range(10), 2, 3, 4]
+    for k, src in enumerate(order):
+        (folder / f"{k:06d}.bin").symlink_to(revisit_sequence.seq / "velodyne" / f"{src:06d}.bin")
+    retrieve = LoopEngine.best_matches
+    misses = {11}
+
+    def missing(self, frame, description, top):  # noqa: ANN001, ANN202 - the descriptors rank it too low
+        return [] if frame in misses else retrieve(self, frame, description, top)
+
+    monkeypatch.setattr(LoopEngine, "best_matches", missing)
+    found = {}
+    for track in (0, 1):
+        out = tmp_path / f"track{track}.jsonl"
+        cfg = DetectLoopsConfig(describer="fpfh", threads=1,
+                                engine=EngineConfig(exclude=3, register_top=2, loop_radius=5.0, track_loops=track))
+        detect_loops(folder, out, cfg, progress=False)
+        found[track] = {d["query"]: d for d in map(json.loads, out.read_text().splitlines())}
+    assert found[0][10]["match"] == 2 and found[0][11]["match"] is None
+    assert found[1][10]["match"] == 2 and found[1][11]["match"] == 3 and found[1][11]["accepted"] is True
+    assert np.linalg.norm(np.reshape(found[1][11]["T"], (4, 4))[:3, 3]) < 0.05   # the same scan
+    assert found[1][12]["match"] == 4
+    # the first query after a loop-less one has nothing to follow
+    misses.clear()
+    misses.update({10, 11})
+    out = tmp_path / "chain.jsonl"
+    detect_loops(folder, out, DetectLoopsConfig(describer="fpfh", threads=1, engine=EngineConfig(
+        exclude=3, register_top=2, loop_radius=5.0, track_loops=1)), progress=False)
+    chain = {d["query"]: d for d in map(json.loads, out.read_text().splitlines())}
+    assert chain[10]["match"] is None and chain[11]["match"] is None and chain[12]["match"] == 4
+    with pytest.raises(ValueError, match="track_loops"):
+        EngineConfig(register=False, track_loops=1)

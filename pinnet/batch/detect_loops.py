@@ -41,10 +41,11 @@ from typing import Any
 import numpy as np
 
 from pinnet.batch.describers import LocalDescriber, make_describer
-from pinnet.batch.engine import EngineConfig, LoopEngine
+from pinnet.batch.engine import ROBOT, EngineConfig, LoopEngine
 from pinnet.batch.jsonl import JsonLinesWriter, finite_or_none, transform_list
 from pinnet.batch.scans import open_scans
 from pinnet.batch.timing import StageTimer
+from pinnet.retrieval import Candidate
 
 __all__ = ["DETECT_METHODS", "DetectLoopsConfig", "DetectLoopsSummary", "choose_registration", "detect_loops"]
 
@@ -118,6 +119,7 @@ def _local(seq, out: Path, local: LocalDescriber, cfg: EngineConfig, progress: b
     engine = LoopEngine(local.dim, local.max_keypoints, cfg, local.name)
     timer = StageTimer()
     matched = registered = accepted = 0
+    last_loop: int | None = None        # the previous query's verified match (loop tracking)
     bar = _bar(len(seq), progress, f"detect-loops ({local.name})")
     try:
         with JsonLinesWriter(out) as writer:
@@ -135,19 +137,23 @@ def _local(seq, out: Path, local: LocalDescriber, cfg: EngineConfig, progress: b
                 cand = cands[0] if cands else None
                 T = verdict = rejected = None
                 error = None
-                if cands and cfg.register:
-                    regs, errors = [], []
+                if cfg.register and (cands or last_loop is not None):
+                    def load(k: int, scan=scan, i=i):  # noqa: ANN001, ANN202
+                        return scan if k == i else seq[k]
+
                     with timer("register"):
-                        for c in cands:
-                            try:
-                                regs.append((c, engine.register(i, desc, c.frame_index,
-                                                                lambda k: scan if k == i else seq[k])))
-                            except ValueError as exc:    # e.g. that match's scan became unreadable
-                                errors.append(f"cannot register with frame {c.frame_index}: {exc}")
+                        regs, errors = _register_candidates(engine, i, desc, cands, load)
+                        k = _pick(regs, cfg.loop_radius)
+                        if cfg.track_loops and last_loop is not None and (k is None or not regs[k][1].verdict.accepted):
+                            near = engine.near_frames(last_loop, i, cfg.track_loops, {c.frame_index for c in cands})
+                            tracked, more_errors = _register_frames(engine, i, desc, near, load)
+                            errors += more_errors
+                            t = _pick(tracked, cfg.loop_radius)
+                            if t is not None and tracked[t][1].verdict.accepted:
+                                k = len(regs) + t
+                            regs += tracked
                     if regs:
                         registered += 1                 # queries registered, like accepted
-                        k = choose_registration([float(np.linalg.norm(r.T[:3, 3])) for _, r in regs],
-                                                [bool(r.verdict.accepted) for _, r in regs], cfg.loop_radius)
                         if k is None:
                             cand, rejected = None, len(regs)
                         else:
@@ -158,6 +164,7 @@ def _local(seq, out: Path, local: LocalDescriber, cfg: EngineConfig, progress: b
                         cand = None
                     if errors:
                         error = "; ".join(errors)
+                last_loop = cand.frame_index if cand is not None and verdict else None
                 matched += cand is not None
                 engine.add(i, desc)
                 line = {"query": i, "match": None if cand is None else cand.frame_index,
@@ -175,6 +182,43 @@ def _local(seq, out: Path, local: LocalDescriber, cfg: EngineConfig, progress: b
             bar.close()
     return _summary(out, local.name, len(seq), matched, registered, accepted, timer, t_start,
                     ("describe", "query", "register"))
+
+
+def _register_candidates(engine: LoopEngine, frame: int, desc, cands, load) -> tuple[list, list[str]]:  # noqa: ANN001
+    """(candidate, Registered) for each retrieved candidate that could be registered, and the
+    errors of those that could not (e.g. that match's scan became unreadable)."""
+    regs, errors = [], []
+    for c in cands:
+        try:
+            regs.append((c, engine.register(frame, desc, c.frame_index, load)))
+        except ValueError as exc:
+            errors.append(f"cannot register with frame {c.frame_index}: {exc}")
+    return regs, errors
+
+
+def _register_frames(engine: LoopEngine, frame: int, desc, frames: Sequence[int], load) -> tuple[list, list[str]]:  # noqa: ANN001
+    """As :func:`_register_candidates` for stored frames that retrieval did not propose (loop
+    tracking): each becomes a candidate carrying its registration's d(P, Q), and the list is
+    ordered by it, best first, as retrieved candidates are."""
+    regs, errors = [], []
+    for f in frames:
+        try:
+            r = engine.register(frame, desc, f, load)
+        except ValueError as exc:
+            errors.append(f"cannot register with frame {f}: {exc}")
+            continue
+        regs.append((Candidate(f, ROBOT, f, float(r.result.descriptor_distance), float("nan"),
+                               np.zeros((0, 2), np.int64), np.zeros(0, np.float32)), r))
+    regs.sort(key=lambda cr: cr[0].distance)
+    return regs, errors
+
+
+def _pick(regs: list, loop_radius: float | None) -> int | None:
+    """:func:`choose_registration` over (candidate, Registered) pairs; None for none."""
+    if not regs:
+        return None
+    return choose_registration([float(np.linalg.norm(r.T[:3, 3])) for _, r in regs],
+                               [bool(r.verdict.accepted) for _, r in regs], loop_radius)
 
 
 def choose_registration(shifts: Sequence[float], accepted: Sequence[bool],

@@ -75,6 +75,13 @@ class EngineConfig:
     # (bench/loop_candidates.py; docs/RESULTS.md), best with register_top 8 (4 costs half the
     # registrations for a little less recall on opposite-direction revisits). None: the rule above.
     loop_radius: float | None = None
+    # Loop tracking (ours, not the paper's): a revisit lasts many frames, so when the previous
+    # query reported a verified loop to frame m and none of this query's candidates verifies
+    # (within loop_radius when set), the stored frames m - w .. m + w (w = track_loops) are
+    # registered too and the same rule picks among them. It recovers revisits whose true frame
+    # the descriptors rank below the shortlist, right after one that was found; every reported
+    # loop is still a verified registration. 0: off (the paper's retrieval only).
+    track_loops: int = 0
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
     verification: VerificationConfig | None = None   # None: VerificationConfig.for_describer(describer)
     cloud_cache: int = 16           # prepared clouds kept (LRU) for repeated matches
@@ -83,6 +90,8 @@ class EngineConfig:
     def __post_init__(self) -> None:
         if self.exclude < 0 or self.k_shortlist < 1 or self.cloud_cache < 1 or self.register_top < 1:
             raise ValueError("exclude must be >= 0, k_shortlist, register_top and cloud_cache >= 1")
+        if self.track_loops < 0 or (self.track_loops and not self.register):
+            raise ValueError("track_loops must be >= 0 and needs registration (it follows verified loops)")
         if self.loop_radius is not None and not (self.loop_radius > 0 and self.register):
             raise ValueError("loop_radius must be > 0 and needs registration (it is the registered distance)")
 
@@ -144,6 +153,14 @@ class LoopEngine:
             return []
         return self.database.query(description, robot=ROBOT, frame_index=frame, top=top,
                                    exclude=self.config.exclude)
+
+    def near_frames(self, frame: int, query_frame: int, width: int, skip: set[int] = frozenset()) -> list[int]:
+        """Stored frames within ``width`` of ``frame`` (nearest first) that ``query_frame`` may
+        match (older than query_frame - exclude), except those in ``skip``: where loop tracking
+        looks."""
+        near = sorted(range(frame - width, frame + width + 1), key=lambda f: (abs(f - frame), f))
+        limit = query_frame - self.config.exclude
+        return [f for f in near if f < limit and f not in skip and f in self.database]
 
     def cloud(self, frame: int, load_scan: Callable[[int], np.ndarray]) -> PreparedCloud:
         """The prepared dense cloud of a frame, from the LRU cache or built from its scan."""
