@@ -15,7 +15,11 @@ write one JSON line per query frame (DESIGN.md "Contracts"):
   ``EngineConfig.loop_radius`` = R the match is the first registered candidate that verifies
   and whose registered translation is below R; when none is, the query reports no loop
   (``match``, ``T`` and ``accepted`` null, a ``rejected`` count of the candidates
-  registered); so is a query none of whose candidates could be registered. ``T`` is null with
+  registered); so is a query none of whose candidates could be registered. With
+  ``EngineConfig.track_loops`` = W, a query none of whose candidates verifies (within R when
+  set) after a query that reported a verified loop to frame m also registers the stored
+  frames m - W .. m + W and reports the first of them (by d(P, Q)) the same rule takes;
+  ``distance`` is then that frame's d(P, Q) from its registration. ``T`` is null with
   ``register=False`` and always for ``scancontext`` (it estimates a yaw, not a pose).
 * ``accepted``: the engine's verification verdict on that registration (an extra field the
   contract's readers ignore); null when not registered. The place-recognition metrics use
