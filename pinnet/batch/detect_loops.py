@@ -37,7 +37,7 @@ from __future__ import annotations
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from os import PathLike
 from pathlib import Path
 from typing import Any
@@ -189,8 +189,8 @@ def _local(seq, out: Path, local: LocalDescriber, cfg: EngineConfig, progress: b
 
 
 def _register_candidates(engine: LoopEngine, frame: int, desc, cands, load) -> tuple[list, list[str]]:  # noqa: ANN001
-    """(candidate, Registered) for each retrieved candidate that could be registered, and the
-    errors of those that could not (e.g. that match's scan became unreadable)."""
+    """(candidate, Registered) for each candidate that could be registered, in the given
+    order, and the errors of those that could not (e.g. that match's scan became unreadable)."""
     regs, errors = [], []
     for c in cands:
         try:
@@ -201,20 +201,13 @@ def _register_candidates(engine: LoopEngine, frame: int, desc, cands, load) -> t
 
 
 def _register_frames(engine: LoopEngine, frame: int, desc, frames: Sequence[int], load) -> tuple[list, list[str]]:  # noqa: ANN001
-    """As :func:`_register_candidates` for stored frames that retrieval did not propose (loop
-    tracking): each becomes a candidate carrying its registration's d(P, Q), and the list is
-    ordered by it, best first, as retrieved candidates are."""
-    regs, errors = [], []
-    for f in frames:
-        try:
-            r = engine.register(frame, desc, f, load)
-        except ValueError as exc:
-            errors.append(f"cannot register with frame {f}: {exc}")
-            continue
-        regs.append((Candidate(f, ROBOT, f, float(r.result.descriptor_distance), float("nan"),
-                               np.zeros((0, 2), np.int64), np.zeros(0, np.float32)), r))
-    regs.sort(key=lambda cr: cr[0].distance)
-    return regs, errors
+    """:func:`_register_candidates` for stored frames retrieval did not propose (loop tracking):
+    each becomes a candidate with its registration's d(P, Q), best first, as retrieved ones are."""
+    nothing = (np.zeros((0, 2), np.int64), np.zeros(0, np.float32))
+    cands = [Candidate(f, ROBOT, f, float("nan"), float("nan"), *nothing) for f in frames]
+    regs, errors = _register_candidates(engine, frame, desc, cands, load)
+    regs = [(replace(c, distance=float(r.result.descriptor_distance)), r) for c, r in regs]
+    return sorted(regs, key=lambda cr: cr[0].distance), errors
 
 
 def _pick(regs: list, loop_radius: float | None) -> int | None:
