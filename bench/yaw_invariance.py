@@ -38,12 +38,12 @@ def yaw_matrix(deg: float) -> np.ndarray:
     return np.array([[np.cos(t), -np.sin(t), 0.0], [np.sin(t), np.cos(t), 0.0], [0.0, 0.0, 1.0]], np.float32)
 
 
-def self_match_fraction(net, points: np.ndarray, yaw_deg: float, reference=None) -> float:
-    """Fraction of the top-256 correspondences between ``points`` and its turned copy that
-    land within one first-level voxel (in metres, after scene-scale normalisation)."""
+def self_match_fraction(net, points: np.ndarray, yaw_deg: float, reference) -> float:
+    """Fraction of the top-256 correspondences between ``points`` (described as ``reference``,
+    a PinNetOutput) and its turned copy that land within one first-level voxel (in metres,
+    after scene-scale normalisation)."""
     from pinnet.retrieval.distance import batched_scan_distances
 
-    reference = reference or net.describe_output(points)
     R = yaw_matrix(yaw_deg)
     turned = net.describe(points @ R.T + NUDGE)
     d = batched_scan_distances(reference.descriptors, [turned.descriptors])

@@ -26,7 +26,7 @@ Registration
 from __future__ import annotations
 
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -154,7 +154,7 @@ class LoopEngine:
         return self.database.query(description, robot=ROBOT, frame_index=frame, top=top,
                                    exclude=self.config.exclude)
 
-    def near_frames(self, frame: int, query_frame: int, width: int, skip: set[int] = frozenset()) -> list[int]:
+    def near_frames(self, frame: int, query_frame: int, width: int, skip: Collection[int] = ()) -> list[int]:
         """Stored frames within ``width`` of ``frame`` (nearest first) that ``query_frame`` may
         match (older than query_frame - exclude), except those in ``skip``: where loop tracking
         looks."""
