@@ -68,6 +68,52 @@ def test_either_check_alone_rejects(registered):
     assert verify(_result_like(r, num_correspondence_inliers=1), relaxed).accepted
 
 
+def test_enough_overlap_accepts_a_registration_with_few_consistent_matches(registered):
+    _, r = next((p, r) for p, r in registered if p.is_loop)
+    cfg = replace(VerificationConfig(), overlap_inlier_ratio=0.6)
+    few = _result_like(r, num_correspondence_inliers=cfg.min_correspondence_inliers - 1)
+    assert verify(_result_like(few, inlier_ratio=0.6), cfg).accepted
+    below = verify(_result_like(few, inlier_ratio=0.59), cfg)
+    assert not below.accepted and below.reasons == ("too few consistent correspondences",)
+    assert not verify(_result_like(few, inlier_ratio=0.6), replace(cfg, overlap_inlier_ratio=None)).accepted
+    # the overlap stands in for the count only: no fit, or a large GICP correction, still rejects
+    assert not verify(_result_like(few, inlier_ratio=0.9, coarse_ok=False), cfg).accepted
+    assert not verify(_result_like(few, inlier_ratio=0.9, gicp_error=cfg.max_gicp_error * 2), cfg).accepted
+
+
+def test_the_overlap_threshold_keeps_wrong_poses_out_and_the_wrong_candidates_rejected():
+    import numpy as np
+
+    from pinnet.registration import DEFAULT_CALIBRATION
+    from pinnet.registration.tuning import rates, with_overlap_threshold
+
+    T_off = np.eye(4)
+    T_off[0, 3] = 10.0                                      # 10 m off: a wrongly posed registration
+    # (kind, inlier ratio, consistent matches, pose): true loops the count rejects (2 and 4
+    # matches), wrong poses with low overlap, and far "wrong" candidates that registered
+    # correctly with real overlap (0.6 and 0.8)
+    rows = ([("loop", 0.9, 20, np.eye(4))] * 96 + [("loop", 0.65, 2, np.eye(4)), ("loop", 0.85, 4, np.eye(4))]
+            + [("far", 0.2, 4, T_off)] * 97 + [("far", 0.25, 12, T_off), ("hard", 0.6, 3, np.eye(4)),
+                                              ("hard", 0.8, 5, np.eye(4))])
+    n = len(rows)
+    R = dict(kind=np.array([r[0] for r in rows]), inlier_ratios=np.array([[r[1]] * 3 for r in rows]),
+             n_corr_inliers=np.array([r[2] for r in rows]), T=np.stack([r[3] for r in rows]),
+             T_gt=np.tile(np.eye(4), (n, 1, 1)), H=np.tile(np.eye(6) * 1e6, (n, 1, 1)),
+             S_kabsch=np.tile(np.eye(6), (n, 1, 1)), T_coarse=np.stack([r[3] for r in rows]))
+    v = VerificationConfig(min_inlier_ratio=0.3, max_gicp_error=1e9, min_correspondence_inliers=10)
+    # 0.1 above the highest wrong pose (0.25) is 0.35; up to 0.6 both overlapping "wrong"
+    # pairs pass (98 % rejected), up to 0.8 one of them (99 %)
+    assert with_overlap_threshold(R, DEFAULT_CALIBRATION, v, min_reject=0.975).overlap_inlier_ratio == 0.35
+    chosen = with_overlap_threshold(R, DEFAULT_CALIBRATION, v, min_reject=0.985)
+    assert chosen.overlap_inlier_ratio == 0.61
+    assert with_overlap_threshold(R, DEFAULT_CALIBRATION, v, min_reject=0.995).overlap_inlier_ratio == 0.81
+    r = rates(R, DEFAULT_CALIBRATION, chosen)
+    assert r["accepted_wrong_pose"] == 0 and r["loop_accept"] == pytest.approx(97 / 98)   # the 0.85 loop, not the 0.65
+    # wrong poses above 0.85 leave nothing between them (+ 0.1) and 0.95
+    R["inlier_ratios"][R["kind"] == "far"] = 0.86
+    assert with_overlap_threshold(R, DEFAULT_CALIBRATION, v).overlap_inlier_ratio is None
+
+
 def test_the_papers_plain_pipeline_is_not_failed_by_the_clique_count(registered):
     """Without a robust step every correspondence counts as an inlier."""
     p, _ = next((p, r) for p, r in registered if p.is_loop)

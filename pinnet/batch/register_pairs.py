@@ -34,6 +34,7 @@ from pinnet.batch.timing import StageTimer
 from pinnet.registration import (
     RegistrationConfig,
     VerificationConfig,
+    checks,
     coarse_align,
     inlier_ratio,
     prepare_cloud,
@@ -121,10 +122,9 @@ def register_pairs(sequence: str | PathLike[str], pairs: str | PathLike[str], ou
                     T = coarse.T
                     ratio = inlier_ratio(src_cloud, tgt_cloud, T, reg_cfg.inlier_radius, True,
                                          reg_cfg.gicp.num_threads)
-                    v = verification
                     chi2 = None
-                    ok = bool(ratio >= v.min_inlier_ratio and coarse.fit.ok
-                              and coarse.fit.num_inliers >= v.min_correspondence_inliers)
+                    inl, _, fit_ok = checks(ratio, 0.0, coarse.fit.ok, coarse.fit.num_inliers, verification)
+                    ok = bool(inl and fit_ok)   # no GICP: no correction to gate
                 ms = (time.perf_counter() - t0) * 1e3
                 timer.add("register", ms)
                 accepted += int(ok)

@@ -32,7 +32,7 @@ from .information import InformationCalibration
 from .pipeline import RegistrationConfig, coarse_align, refine
 from .se3 import invert, se3_log
 from .simulated import simulated_pairs
-from .verification import VerificationConfig
+from .verification import VerificationConfig, checks
 
 STYLES = ("town", "campus", "industrial")
 RADII = (0.25, 0.5, 1.0)
@@ -45,12 +45,14 @@ def _raw_config(config: RegistrationConfig) -> RegistrationConfig:
 
 def collect_world(seed: int, describer, config: RegistrationConfig, *, sensor: str = "hdl64",
                   true_pairs: int = 15, far_pairs: int = 10, hard_pairs: int = 10,
-                  min_points: int = 1000) -> list[dict]:
-    """Register the candidates of one world; one record (a dict of raw numbers) per candidate."""
+                  min_points: int = 1000, loop_radius: float = 5.0) -> list[dict]:
+    """Register the candidates of one world; one record (a dict of raw numbers) per candidate.
+    Loop pairs are scans within ``loop_radius`` m (what the thresholds were chosen on: 5 m)."""
     from .matching import inter_scan_distance
 
     style = STYLES[seed % len(STYLES)]
-    pairs = simulated_pairs(seed, sensor=sensor, style=style, true_pairs=true_pairs, false_pairs=far_pairs)
+    pairs = simulated_pairs(seed, sensor=sensor, style=style, true_pairs=true_pairs, false_pairs=far_pairs,
+                            loop_radius=loop_radius)
     # A pose inside an obstacle can give a (nearly) empty scan: not a candidate anyone would make.
     pairs = [p for p in pairs if min(len(p.source), len(p.target)) >= min_points]
     raw = _raw_config(config)
@@ -157,8 +159,9 @@ def fit_calibration(R: dict[str, np.ndarray]) -> tuple[InformationCalibration, d
 
 def accepted(R: dict[str, np.ndarray], chi: np.ndarray, v: VerificationConfig, radius_index: int = 1) -> np.ndarray:
     """The verification decision of every record (``verify`` on the stored numbers)."""
-    return ((R["inlier_ratios"][:, radius_index] >= v.min_inlier_ratio) & (chi <= v.max_gicp_error)
-            & (R["n_corr_inliers"] >= max(v.min_correspondence_inliers, 3)))   # 3: RobustFit.ok
+    inl, ok, coarse = checks(R["inlier_ratios"][:, radius_index], chi, R["n_corr_inliers"] >= 3,   # 3: RobustFit.ok
+                             R["n_corr_inliers"], v)
+    return inl & ok & coarse
 
 
 def rates(R: dict[str, np.ndarray], cal: InformationCalibration, v: VerificationConfig,
@@ -178,7 +181,8 @@ def rates(R: dict[str, np.ndarray], cal: InformationCalibration, v: Verification
 
 
 def choose_thresholds(R: dict[str, np.ndarray], cal: InformationCalibration, min_accept: float = 0.95,
-                      radius_index: int = 1) -> tuple[VerificationConfig, dict]:
+                      radius_index: int = 1, *, overlap: bool = False, overlap_margin: float = 0.1,
+                      min_reject: float = 0.99) -> tuple[VerificationConfig, dict]:
     """The three thresholds, one rule each (``rates`` reports what they give):
 
     1. ``min_inlier_ratio``: the middle of the gap between the highest structure inlier
@@ -190,6 +194,12 @@ def choose_thresholds(R: dict[str, np.ndarray], cal: InformationCalibration, min
        registration produced (it separated nothing on the validation worlds; see below).
     3. ``min_correspondence_inliers``: the count that, with 1 and 2, rejects the most wrong
        candidates while accepting at least ``min_accept`` of the loop pairs (ties: smaller).
+    4. ``overlap_inlier_ratio`` (``overlap=True``; ours): the lowest inlier ratio on a 0.01
+       grid, at least ``overlap_margin`` above that of every wrongly posed registration, at
+       which the four rules together still reject at least ``min_reject`` of the wrong
+       candidates; None when no value up to 0.95 does. The second condition binds: a "wrong
+       candidate" may be a correct registration of two scans > 30 m apart that really
+       overlap (the label counts it wrong all the same), and the overlap rule would pass it.
     """
     chi = chi2_gate(R, cal)
     inl = R["inlier_ratios"][:, radius_index]
@@ -215,7 +225,26 @@ def choose_thresholds(R: dict[str, np.ndarray], cal: InformationCalibration, min
             best = (key, nc)
     v = VerificationConfig(min_inlier_ratio=ti, max_gicp_error=tc,
                            min_correspondence_inliers=3 if best is None else best[1])
+    if overlap:
+        v = with_overlap_threshold(R, cal, v, radius_index, overlap_margin, min_reject)
     return v, rates(R, cal, v, radius_index)
+
+
+def with_overlap_threshold(R: dict[str, np.ndarray], cal: InformationCalibration, v: VerificationConfig,
+                           radius_index: int = 1, margin: float = 0.1, min_reject: float = 0.99) -> VerificationConfig:
+    """``v`` with ``overlap_inlier_ratio`` chosen by rule 4 of :func:`choose_thresholds` (None
+    when no value qualifies), its other thresholds as they are."""
+    chi = chi2_gate(R, cal)
+    re, te = true_errors(R)
+    wrong_pose = (re >= 5.0) | (te >= 2.0)
+    wrong = R["kind"] != "loop"
+    inl = R["inlier_ratios"][:, radius_index]
+    lowest = max(v.min_inlier_ratio, float(inl[wrong_pose].max(initial=0.0)) + margin)
+    for t in np.round(np.arange(np.ceil(lowest * 100 - 1e-6) / 100, 0.955, 0.01), 2):
+        with_t = replace(v, overlap_inlier_ratio=float(t))
+        if 1 - accepted(R, chi, with_t, radius_index)[wrong].mean() >= min_reject:
+            return with_t
+    return replace(v, overlap_inlier_ratio=None)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -236,7 +265,24 @@ def main(argv: list[str] | None = None) -> None:
     f.add_argument("--default-calibration", action="store_true",
                    help="choose the thresholds under the shipped covariance calibration, not the refitted one "
                         "(for another describer behind the same registration)")
+    f.add_argument("--overlap", action="store_true",
+                   help="also choose overlap_inlier_ratio (rule 4 of choose_thresholds)")
+    o = sub.add_parser("overlap", help="rule 4 alone, on top of a describer's shipped thresholds")
+    o.add_argument("files", nargs="+")
+    o.add_argument("--describer", default="pinnet")
+    o.add_argument("--check", nargs="*", default=[], help="other record files to report the rates on")
     args = ap.parse_args(argv)
+    if args.cmd == "overlap":
+        from .information import DEFAULT_CALIBRATION
+
+        R = _records(args.files)
+        shipped = replace(VerificationConfig.for_describer(args.describer), overlap_inlier_ratio=None)
+        v = with_overlap_threshold(R, DEFAULT_CALIBRATION, shipped)
+        for name, cfg in (("shipped without it", shipped), ("with rule 4", v)):
+            print(f"{name}: {cfg}\n  rates: {rates(R, DEFAULT_CALIBRATION, cfg)}")
+            for other in args.check:
+                print(f"  on {other}: {rates(_records([other]), DEFAULT_CALIBRATION, cfg)}")
+        return
     if args.cmd == "collect":
         from pinnet.batch.describers import make_describer
 
@@ -252,8 +298,7 @@ def main(argv: list[str] | None = None) -> None:
             print(f"world {s}: {len(recs)} records, {time.perf_counter() - t:.1f} s", flush=True)
             np.savez_compressed(args.out, **stack_records(recs))   # after every world: resumable
         return
-    parts = [dict(np.load(p, allow_pickle=False)) for p in args.files]
-    R = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    R = _records(args.files)
     cal, diag = fit_calibration(R)
     print(f"calibration from {diag['n']} good loop pairs: gicp_inflation={cal.gicp_inflation:.4g} "
           f"coarse_inflation={cal.coarse_inflation:.4g}")
@@ -271,12 +316,17 @@ def main(argv: list[str] | None = None) -> None:
 
         cal = DEFAULT_CALIBRATION
         print(f"thresholds under the shipped calibration {cal}")
-    v, r = choose_thresholds(R, cal)
+    v, r = choose_thresholds(R, cal, overlap=args.overlap)
     print(f"thresholds: {v}")
     print(f"  rates: {r}")
     for other in args.check:
-        Rc = dict(np.load(other, allow_pickle=False))
-        print(f"  on {other}: {rates(Rc, cal, v)}")
+        print(f"  on {other}: {rates(_records([other]), cal, v)}")
+
+
+
+def _records(files: list[str]) -> dict[str, np.ndarray]:
+    parts = [dict(np.load(p, allow_pickle=False)) for p in files]
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
 if __name__ == "__main__":

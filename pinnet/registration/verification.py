@@ -13,7 +13,12 @@ A registered candidate is rejected when
   ``max_gicp_error``, OR
 * the robust step kept fewer than ``min_correspondence_inliers`` mutually consistent
   correspondences, or could not fit at all (``coarse_ok``). Without a robust step (the
-  paper's plain pipeline) every correspondence counts, so this check passes.
+  paper's plain pipeline) every correspondence counts, so this check passes. Ours, when
+  ``overlap_inlier_ratio`` is set: a registration whose structure inlier ratio reaches it
+  needs only a fit (the robust step's 3), because that much overlap after GICP is evidence
+  on its own -- on validation world 100 the revisits the count rejected were driven the
+  opposite way, registered to within centimetres with inlier ratios of 0.6-0.8, yet kept
+  only 1-9 consistent descriptor matches (descriptors are least alike across a 180 deg turn).
 
 How the thresholds were chosen is in :data:`VerificationConfig`'s docstring.
 """
@@ -21,6 +26,8 @@ How the thresholds were chosen is in :data:`VerificationConfig`'s docstring.
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+import numpy as np
 
 from .results import RegistrationResult
 
@@ -59,6 +66,7 @@ class VerificationConfig:
     min_inlier_ratio: float = 0.46
     max_gicp_error: float = 290.0
     min_correspondence_inliers: int = 8
+    overlap_inlier_ratio: float | None = None   # module docstring; None: the count always applies
 
     @classmethod
     def for_describer(cls, describer: str) -> "VerificationConfig":
@@ -80,8 +88,15 @@ TUNED: dict[str, VerificationConfig] = {
     # poses accepted -- the 2 "wrong" ones accepted are scans 30 and 35 m apart that registered
     # correctly (TE <= 3 mm, 64-65 % structure overlap): real overlaps the > 30 m label calls
     # wrong. On worlds 110-114 (not used for choosing): 100 % of 45 loops accepted, 100 % of 80
-    # wrong rejected. Retune whenever the weights change (docs/TRAINING.md, "Shipped weights").
-    "pinnet": VerificationConfig(min_inlier_ratio=0.36, max_gicp_error=120.0, min_correspondence_inliers=10),
+    # wrong rejected. ``overlap_inlier_ratio`` by rule 4 of ``tuning.choose_thresholds`` on top
+    # of those three, on 40 validation worlds (``bench/verification_rates.py --seeds 100-139
+    # --records R.npz``, then ``python -m pinnet.registration.tuning overlap R.npz``; 360 loops,
+    # 760 wrong candidates): loops kept 96.4 -> 97.5 %, wrong ones rejected 99.2 -> 99.1 % (the
+    # extra ones accepted are correct registrations of really overlapping scans 30-40 m apart),
+    # 0 wrong poses accepted either way (the highest inlier ratio of any wrong pose: 0.29).
+    # Retune whenever the weights change (docs/TRAINING.md, "Shipped weights").
+    "pinnet": VerificationConfig(min_inlier_ratio=0.36, max_gicp_error=120.0, min_correspondence_inliers=10,
+                                 overlap_inlier_ratio=0.71),
 }
 
 
@@ -105,9 +120,21 @@ class Verdict:
         return tuple(out)
 
 
+def checks(inlier_ratio, gicp_error, coarse_ok, num_correspondence_inliers,
+           config: VerificationConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The three checks of the module docstring, elementwise over scalars or arrays (the
+    tuning scores stored records with the same function ``verify`` uses)."""
+    ratio = np.asarray(inlier_ratio, np.float64)
+    inl = ratio >= config.min_inlier_ratio
+    chi = np.asarray(gicp_error, np.float64) <= config.max_gicp_error   # NaN compares False: rejected
+    enough = np.asarray(num_correspondence_inliers) >= config.min_correspondence_inliers
+    if config.overlap_inlier_ratio is not None:
+        enough = enough | (ratio >= config.overlap_inlier_ratio)
+    return inl, chi, np.asarray(coarse_ok, bool) & enough
+
+
 def verify(result: RegistrationResult, config: VerificationConfig = VerificationConfig()) -> Verdict:
     """Accept or reject one registration (see the module docstring)."""
-    inl = result.inlier_ratio >= config.min_inlier_ratio
-    chi = result.gicp_error <= config.max_gicp_error       # NaN compares False: rejected
-    coarse = result.coarse_ok and result.num_correspondence_inliers >= config.min_correspondence_inliers
-    return Verdict(bool(inl and chi and coarse), bool(inl), bool(chi), bool(coarse))
+    inl, chi, coarse = (bool(x) for x in checks(result.inlier_ratio, result.gicp_error, result.coarse_ok,
+                                                result.num_correspondence_inliers, config))
+    return Verdict(inl and chi and coarse, inl, chi, coarse)
