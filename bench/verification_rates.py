@@ -4,8 +4,9 @@
     .venv/bin/python bench/verification_rates.py --describer fpfh
     .venv/bin/python bench/verification_rates.py --sensor vlp16 --radius 20 --seeds 240-249
 
-Per world (``pinnet.registration.tuning.collect_world``, the records the thresholds were
-chosen from on validation worlds 100-109): ``--pairs`` loop pairs (two scans within
+Per world (``pinnet.registration.tuning.collect_world``, the kind of records the thresholds
+were chosen from on validation worlds: 100-109 for three of them, 100-139 for the overlap
+rule): ``--pairs`` loop pairs (two scans within
 ``--radius`` m, not temporally adjacent), as many random pairs more than 30 m apart, and as
 many hard wrong candidates (for a loop pair's source, the scan more than 30 m away that is
 most similar by d(P, Q) -- what retrieval proposes). Each candidate goes through the engine's
@@ -16,8 +17,11 @@ calibration: nothing is fitted here. The issue's bound is >= 95 % of true loops 
 
 Loops are also split by how far apart the two sensors are, and "accepted with a wrong pose"
 counts accepted candidates whose pose is off by >= 5 deg or >= 2 m (a wrong loop in the
-graph), whatever their label. The records go to ``--records`` after every world, so an
-interrupted run resumes where it stopped.
+graph), whatever their label; the highest inlier ratio of any such pose, and the wrong
+candidates that nevertheless registered correctly (scans > 30 m apart that really overlap),
+are printed too. The records go to ``--records`` (with the settings that made them) after
+every world, so an interrupted run resumes where it stopped; a file made with other
+settings is refused.
 """
 
 from __future__ import annotations
@@ -39,52 +43,75 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable without
 from pinnet.progress import progress_bar  # noqa: E402
 from pinnet.registration import RegistrationConfig, VerificationConfig  # noqa: E402
 from pinnet.registration.information import DEFAULT_CALIBRATION  # noqa: E402
-from pinnet.registration.tuning import accepted, chi2_gate, collect_world, rates, stack_records, true_errors  # noqa: E402
+from pinnet.registration.tuning import (  # noqa: E402
+    accepted,
+    chi2_gate,
+    collect_world,
+    join_records,
+    rates,
+    stack_records,
+    wrongly_posed,
+)
 from pinnet.training.splits import parse_seeds  # noqa: E402
 
 DISTANCE_BINS = (0.0, 5.0, 10.0, 20.0, np.inf)   # m, loop pairs by sensor distance
 
 
-def collect(seeds: list[int], describer, sensor: str, radius: float, pairs: int, records: Path | None) -> dict:
-    """The records of every world, resumed from ``records`` when it holds some of them."""
-    done: dict[str, np.ndarray] | None = None
+def collect(seeds: list[int], describer, sensor: str, radius: float, pairs: int, records: Path | None,
+            settings: str) -> dict[str, np.ndarray]:
+    """The records of every world, resumed from ``records`` when it holds some of them (made
+    with the same ``settings``; another file is refused, not mixed in)."""
+    parts: list[dict[str, np.ndarray]] = []
     if records is not None and records.exists():
-        done = dict(np.load(records, allow_pickle=False))
-    have = set() if done is None else set(int(s) for s in done["seed"])
-    recs: list[dict] = []
+        with np.load(records, allow_pickle=False) as f:
+            done = {k: f[k] for k in f.files}
+        if str(done.pop("settings", "")) != settings:
+            raise SystemExit(f"{records} holds records made with other settings; pass another --records")
+        parts.append(done)
+    have = set() if not parts else set(int(s) for s in parts[0]["seed"])
     bar = progress_bar(len(seeds), "worlds", "world")
-    for s in seeds:
+    for s in dict.fromkeys(seeds):
         if s not in have:
-            recs += collect_world(s, describer, RegistrationConfig(), sensor=sensor, true_pairs=pairs,
-                                  far_pairs=pairs, hard_pairs=pairs, loop_radius=radius)
-            if records is not None:
-                np.savez_compressed(records, **_joined(done, recs))
+            new = collect_world(s, describer, RegistrationConfig(), sensor=sensor, true_pairs=pairs,
+                                far_pairs=pairs, hard_pairs=pairs, loop_radius=radius)
+            if new:
+                parts.append(stack_records(new))
+                if records is not None:   # after every world, atomically: an interrupted run resumes
+                    tmp = records.with_name(records.name + ".part.npz")
+                    np.savez_compressed(tmp, settings=np.array(settings), **join_records(parts))
+                    os.replace(tmp, records)
         bar.update()
     bar.close()
-    R = _joined(done, recs)
+    if not parts:
+        raise SystemExit(f"worlds {seeds} gave no candidates")
+    R = join_records(parts)
     keep = np.isin(R["seed"], seeds)
     return {k: v[keep] for k, v in R.items()}
 
 
-def _joined(done: dict | None, recs: list[dict]) -> dict[str, np.ndarray]:
-    new = stack_records(recs) if recs else None
-    if done is None or new is None:
-        return done if new is None else new
-    return {k: np.concatenate([done[k], new[k]]) for k in done}
-
-
 def report(R: dict[str, np.ndarray], verification: VerificationConfig) -> dict:
-    """``tuning.rates`` plus loop acceptance per distance bin."""
+    """``tuning.rates`` plus loop acceptance per distance bin, and what separates wrong poses
+    from right ones (the numbers the overlap rule stands on)."""
     out = rates(R, DEFAULT_CALIBRATION, verification)
     acc = accepted(R, chi2_gate(R, DEFAULT_CALIBRATION), verification)
-    re, te = true_errors(R)
+    wrong_pose = wrongly_posed(R)
     loop = R["kind"] == "loop"
+    ratio = R["inlier_ratios"][:, 1]
     out["bins"] = []
     for lo, hi in zip(DISTANCE_BINS[:-1], DISTANCE_BINS[1:]):
         m = loop & (R["distance"] >= lo) & (R["distance"] < hi)
         if m.any():
+            good = m & ~wrong_pose
             out["bins"].append(dict(lo=lo, hi=hi, loops=int(m.sum()), accepted=float(acc[m].mean()),
-                                    registered=float(((re[m] < 5.0) & (te[m] < 2.0)).mean())))
+                                    registered=float(good.sum() / m.sum()),
+                                    registered_kept=float(acc[good].mean()) if good.any() else float("nan")))
+    overlapping = ~loop & ~wrong_pose   # "wrong" by the > 30 m label, yet registered correctly
+    out["max_wrong_pose_inlier_ratio"] = float(ratio[wrong_pose].max(initial=0.0))
+    out["wrong_registered_correctly"] = int(overlapping.sum())
+    if overlapping.any():
+        out["wrong_registered_correctly_ratios"] = [float(ratio[overlapping].min()), float(ratio[overlapping].max())]
+        out["wrong_registered_correctly_metres"] = [float(R["distance"][overlapping].min()),
+                                                    float(R["distance"][overlapping].max())]
     return out
 
 
@@ -109,12 +136,15 @@ def main() -> None:
 
     describer = make_describer(args.describer, args.weights, args.threads)
     verification = VerificationConfig.for_describer(args.describer)
+    records = args.records if args.records is None or args.records.suffix == ".npz" else args.records.with_suffix(
+        args.records.suffix + ".npz")   # numpy would add it anyway
+    settings = json.dumps(dict(describer=args.describer, weights=args.weights, sensor=args.sensor,
+                               radius=args.radius, pairs=args.pairs), sort_keys=True)
     t0 = time.perf_counter()
-    R = collect(seeds, describer, args.sensor, args.radius, args.pairs, args.records)
+    R = collect(seeds, describer, args.sensor, args.radius, args.pairs, records, settings)
     r = report(R, verification)
     seconds = time.perf_counter() - t0
-    span = args.seeds
-    print(f"\n## Verification, {args.describer}, {args.sensor}, loops <= {args.radius:g} m, worlds {span} "
+    print(f"\n## Verification, {args.describer}, {args.sensor}, loops <= {args.radius:g} m, worlds {args.seeds} "
           f"({seconds:.0f} s)\n\nthresholds {verification}\n")
     rows = [("shipped", r)]
     if verification.overlap_inlier_ratio is not None:   # what the overlap rule adds, from the same records
@@ -127,13 +157,19 @@ def main() -> None:
               f"{x['hard_reject']:.1%} ({x['hard']}) | {x['accepted_wrong_pose']} |")
     print(f"\nloops registered correctly (RE < 5 deg, TE < 2 m): {r['loops_registered']} of {r['loops']}, "
           f"of which kept {r['registered_loop_accept']:.1%}\n")
-    print("| sensors apart | loops | registered correctly | kept |")
-    print("|---|---|---|---|")
+    print("| sensors apart | loops | registered correctly | kept | kept of those registered correctly |")
+    print("|---|---|---|---|---|")
     for b in r["bins"]:
         hi = "" if np.isinf(b["hi"]) else f"{b['hi']:g}"
-        print(f"| {b['lo']:g}-{hi} m | {b['loops']} | {b['registered']:.1%} | {b['accepted']:.1%} |")
+        print(f"| {b['lo']:g}-{hi} m | {b['loops']} | {b['registered']:.1%} | {b['accepted']:.1%} "
+              f"| {b['registered_kept']:.1%} |")
+    print(f"\nhighest structure inlier ratio of a wrongly posed registration: {r['max_wrong_pose_inlier_ratio']:.2f}")
+    if r["wrong_registered_correctly"]:
+        (a, b), (m0, m1) = r["wrong_registered_correctly_ratios"], r["wrong_registered_correctly_metres"]
+        print(f"wrong candidates (by the > 30 m label) that registered correctly: {r['wrong_registered_correctly']} "
+              f"of {r['wrong']}, inlier ratios {a:.2f}-{b:.2f}, {m0:.0f}-{m1:.0f} m apart")
     if args.out:
-        args.out.write_text(json.dumps(dict(vars(args) | dict(records=str(args.records), out=str(args.out)),
+        args.out.write_text(json.dumps(dict(vars(args) | dict(records=str(records), out=str(args.out)),
                                             verification=vars(verification), seconds=seconds,
                                             rates=dict(rows)), indent=1, default=float))
 

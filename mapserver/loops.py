@@ -23,7 +23,10 @@ Candidates
     of the engine's correspondences (``RegistrationConfig.match_mode``, mutual nearest
     neighbours, on the full-precision descriptions) its robust fit keeps -- the clique
     size verification also checks -- and the best with at least ``min_candidate_inliers``
-    become candidates. Why: with FPFH, d(P, Q) barely tells places apart. Measured on two
+    become candidates (so the server never reaches verification's overlap rule, which
+    accepts fewer consistent matches when the registration overlaps strongly: lowering this
+    screen would mean more verifications per keyframe; not measured yet). Why: with FPFH,
+    d(P, Q) barely tells places apart. Measured on two
     simulated HDL-64 town drives (worlds 102 and 107, 2 robots, a keyframe every 25 frames,
     36 queries with a revisit < 5 m among ~33 stored keyframes), the rank of the true match
     was 0 for 4/36 queries by d(P, Q) (median 10.5, max 24), by global key 0 for 8/36

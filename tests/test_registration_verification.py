@@ -92,12 +92,14 @@ def test_the_overlap_threshold_keeps_wrong_poses_out_and_the_wrong_candidates_re
     # (kind, inlier ratio, consistent matches, pose): true loops the count rejects (2 and 4
     # matches), wrong poses with low overlap, and far "wrong" candidates that registered
     # correctly with real overlap (0.6 and 0.8)
-    rows = ([("loop", 0.9, 20, np.eye(4))] * 96 + [("loop", 0.65, 2, np.eye(4)), ("loop", 0.85, 4, np.eye(4))]
+    rows = ([("loop", 0.9, 20, np.eye(4))] * 95 + [("loop", 0.65, 4, np.eye(4)), ("loop", 0.85, 4, np.eye(4)),
+                                                    ("loop", 0.95, 2, np.eye(4))]     # 2 matches: no fit
             + [("far", 0.2, 4, T_off)] * 97 + [("far", 0.25, 12, T_off), ("hard", 0.6, 3, np.eye(4)),
                                               ("hard", 0.8, 5, np.eye(4))])
     n = len(rows)
     R = dict(kind=np.array([r[0] for r in rows]), inlier_ratios=np.array([[r[1]] * 3 for r in rows]),
-             n_corr_inliers=np.array([r[2] for r in rows]), T=np.stack([r[3] for r in rows]),
+             n_corr_inliers=np.array([r[2] for r in rows]), coarse_ok=np.array([r[2] >= 3 for r in rows]),
+             T=np.stack([r[3] for r in rows]),
              T_gt=np.tile(np.eye(4), (n, 1, 1)), H=np.tile(np.eye(6) * 1e6, (n, 1, 1)),
              S_kabsch=np.tile(np.eye(6), (n, 1, 1)), T_coarse=np.stack([r[3] for r in rows]))
     v = VerificationConfig(min_inlier_ratio=0.3, max_gicp_error=1e9, min_correspondence_inliers=10)
@@ -108,7 +110,8 @@ def test_the_overlap_threshold_keeps_wrong_poses_out_and_the_wrong_candidates_re
     assert chosen.overlap_inlier_ratio == 0.61
     assert with_overlap_threshold(R, DEFAULT_CALIBRATION, v, min_reject=0.995).overlap_inlier_ratio == 0.81
     r = rates(R, DEFAULT_CALIBRATION, chosen)
-    assert r["accepted_wrong_pose"] == 0 and r["loop_accept"] == pytest.approx(97 / 98)   # the 0.85 loop, not the 0.65
+    # the 0.65 and 0.85 loops with 4 matches are accepted, not the 0.95 one without a fit
+    assert r["accepted_wrong_pose"] == 0 and r["loop_accept"] == pytest.approx(97 / 98)
     # wrong poses above 0.85 leave nothing between them (+ 0.1) and 0.95
     R["inlier_ratios"][R["kind"] == "far"] = 0.86
     assert with_overlap_threshold(R, DEFAULT_CALIBRATION, v).overlap_inlier_ratio is None

@@ -34,7 +34,6 @@ from pinnet.batch.timing import StageTimer
 from pinnet.registration import (
     RegistrationConfig,
     VerificationConfig,
-    checks,
     coarse_align,
     inlier_ratio,
     prepare_cloud,
@@ -122,9 +121,11 @@ def register_pairs(sequence: str | PathLike[str], pairs: str | PathLike[str], ou
                     T = coarse.T
                     ratio = inlier_ratio(src_cloud, tgt_cloud, T, reg_cfg.inlier_radius, True,
                                          reg_cfg.gicp.num_threads)
+                    v = verification
                     chi2 = None
-                    inl, _, fit_ok = checks(ratio, 0.0, coarse.fit.ok, coarse.fit.num_inliers, verification)
-                    ok = bool(inl and fit_ok)   # no GICP: no correction to gate
+                    # the count always applies: the overlap rule is about ratios after GICP
+                    ok = bool(ratio >= v.min_inlier_ratio and coarse.fit.ok
+                              and coarse.fit.num_inliers >= v.min_correspondence_inliers)
                 ms = (time.perf_counter() - t0) * 1e3
                 timer.add("register", ms)
                 accepted += int(ok)

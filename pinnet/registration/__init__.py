@@ -43,13 +43,13 @@ from pinnet.registration.pipeline import (
 from pinnet.registration.results import RegistrationResult
 from pinnet.registration.robust import RobustConfig, RobustFit, RobustMethod, clique_fit, ransac, robust_fit
 from pinnet.registration.se3 import mahalanobis_sq, se3_exp, se3_log
-from pinnet.registration.verification import Verdict, VerificationConfig, checks, verify
+from pinnet.registration.verification import Verdict, VerificationConfig, threshold_checks, verify
 
 __all__ = [
     "CoarseAlignment", "DEFAULT_CALIBRATION", "DEFAULT_S", "GicpConfig", "GicpResult", "InformationCalibration",
     "MATCH_MODES", "MatchMode", "Matches", "PreparedCloud", "REAL_SENSOR_CALIBRATION", "RegistrationConfig",
     "RegistrationResult", "RobustConfig", "RobustFit", "RobustMethod", "Verdict", "VerificationConfig",
-    "checks", "clique_fit", "coarse_align", "coarse_from_matches", "descriptor_distances", "gicp_refine", "inlier_ratio",
+    "clique_fit", "coarse_align", "coarse_from_matches", "descriptor_distances", "gicp_refine", "inlier_ratio",
     "inter_scan_distance", "kabsch", "kabsch_batch", "kabsch_covariance", "mahalanobis_sq", "match_descriptors",
-    "prepare_cloud", "ransac", "refine", "register", "robust_fit", "se3_exp", "se3_log", "verify",
+    "prepare_cloud", "ransac", "refine", "register", "robust_fit", "se3_exp", "se3_log", "threshold_checks", "verify",
 ]

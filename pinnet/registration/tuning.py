@@ -32,7 +32,7 @@ from .information import InformationCalibration
 from .pipeline import RegistrationConfig, coarse_align, refine
 from .se3 import invert, se3_log
 from .simulated import simulated_pairs
-from .verification import VerificationConfig, checks
+from .verification import VerificationConfig, threshold_checks
 
 STYLES = ("town", "campus", "industrial")
 RADII = (0.25, 0.5, 1.0)
@@ -159,18 +159,23 @@ def fit_calibration(R: dict[str, np.ndarray]) -> tuple[InformationCalibration, d
 
 def accepted(R: dict[str, np.ndarray], chi: np.ndarray, v: VerificationConfig, radius_index: int = 1) -> np.ndarray:
     """The verification decision of every record (``verify`` on the stored numbers)."""
-    inl, ok, coarse = checks(R["inlier_ratios"][:, radius_index], chi, R["n_corr_inliers"] >= 3,   # 3: RobustFit.ok
-                             R["n_corr_inliers"], v)
+    inl, ok, coarse = threshold_checks(R["inlier_ratios"][:, radius_index], chi, R["coarse_ok"],
+                                       R["n_corr_inliers"], v)
     return inl & ok & coarse
+
+
+def wrongly_posed(R: dict[str, np.ndarray]) -> np.ndarray:
+    """Records whose GICP pose is off by >= 5 deg or >= 2 m, whatever the candidate."""
+    re, te = true_errors(R)
+    return (re >= 5.0) | (te >= 2.0)
 
 
 def rates(R: dict[str, np.ndarray], cal: InformationCalibration, v: VerificationConfig,
           radius_index: int = 1) -> dict[str, float]:
     """Acceptance of loops, rejection of wrong candidates, and wrong poses among the accepted."""
-    re, te = true_errors(R)
     acc = accepted(R, chi2_gate(R, cal), v, radius_index)
     loop = R["kind"] == "loop"
-    wrong_pose = (re >= 5.0) | (te >= 2.0)
+    wrong_pose = wrongly_posed(R)
     hard = R["kind"] == "hard"
     return dict(loops=int(loop.sum()), loop_accept=float(acc[loop].mean()),
                 loops_registered=int((loop & ~wrong_pose).sum()),
@@ -204,8 +209,7 @@ def choose_thresholds(R: dict[str, np.ndarray], cal: InformationCalibration, min
     chi = chi2_gate(R, cal)
     inl = R["inlier_ratios"][:, radius_index]
     loop = R["kind"] == "loop"
-    re, te = true_errors(R)
-    wrong_pose = (re >= 5.0) | (te >= 2.0)
+    wrong_pose = wrongly_posed(R)
     good = loop & ~wrong_pose
     lo, hi = inl[wrong_pose].max(), inl[good].min()
     if lo < hi:
@@ -235,8 +239,7 @@ def with_overlap_threshold(R: dict[str, np.ndarray], cal: InformationCalibration
     """``v`` with ``overlap_inlier_ratio`` chosen by rule 4 of :func:`choose_thresholds` (None
     when no value qualifies), its other thresholds as they are."""
     chi = chi2_gate(R, cal)
-    re, te = true_errors(R)
-    wrong_pose = (re >= 5.0) | (te >= 2.0)
+    wrong_pose = wrongly_posed(R)
     wrong = R["kind"] != "loop"
     inl = R["inlier_ratios"][:, radius_index]
     lowest = max(v.min_inlier_ratio, float(inl[wrong_pose].max(initial=0.0)) + margin)
@@ -323,10 +326,18 @@ def main(argv: list[str] | None = None) -> None:
         print(f"  on {other}: {rates(_records([other]), cal, v)}")
 
 
+def join_records(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """Stacked record sets (``stack_records``' form) as one."""
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
 
 def _records(files: list[str]) -> dict[str, np.ndarray]:
-    parts = [dict(np.load(p, allow_pickle=False)) for p in files]
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    """Record files (``collect`` or bench/verification_rates.py), without scalar metadata."""
+    parts = []
+    for p in files:
+        with np.load(p, allow_pickle=False) as f:
+            parts.append({k: f[k] for k in f.files if f[k].ndim})
+    return join_records(parts)
 
 
 if __name__ == "__main__":

@@ -87,13 +87,13 @@ TUNED: dict[str, VerificationConfig] = {
     # candidates): 95.6 % of the loops accepted, 98.9 % of the wrong candidates rejected, 0 wrong
     # poses accepted -- the 2 "wrong" ones accepted are scans 30 and 35 m apart that registered
     # correctly (TE <= 3 mm, 64-65 % structure overlap): real overlaps the > 30 m label calls
-    # wrong. On worlds 110-114 (not used for choosing): 100 % of 45 loops accepted, 100 % of 80
-    # wrong rejected. ``overlap_inlier_ratio`` by rule 4 of ``tuning.choose_thresholds`` on top
-    # of those three, on 40 validation worlds (``bench/verification_rates.py --seeds 100-139
+    # wrong. On worlds 110-114 (not used for those three): 100 % of 45 loops accepted, 100 % of
+    # 80 wrong rejected. ``overlap_inlier_ratio`` by rule 4 of ``tuning.choose_thresholds`` on
+    # top of the three, on 40 validation worlds (``bench/verification_rates.py --seeds 100-139
     # --records R.npz``, then ``python -m pinnet.registration.tuning overlap R.npz``; 360 loops,
     # 760 wrong candidates): loops kept 96.4 -> 97.5 %, wrong ones rejected 99.2 -> 99.1 % (the
-    # extra ones accepted are correct registrations of really overlapping scans 30-40 m apart),
-    # 0 wrong poses accepted either way (the highest inlier ratio of any wrong pose: 0.29).
+    # one more accepted is a correct registration of really overlapping scans > 30 m apart), 0
+    # wrong poses accepted either way (the highest inlier ratio of any wrong pose there: 0.29).
     # Retune whenever the weights change (docs/TRAINING.md, "Shipped weights").
     "pinnet": VerificationConfig(min_inlier_ratio=0.36, max_gicp_error=120.0, min_correspondence_inliers=10,
                                  overlap_inlier_ratio=0.71),
@@ -120,7 +120,7 @@ class Verdict:
         return tuple(out)
 
 
-def checks(inlier_ratio, gicp_error, coarse_ok, num_correspondence_inliers,
+def threshold_checks(inlier_ratio, gicp_error, coarse_ok, num_correspondence_inliers,
            config: VerificationConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The three checks of the module docstring, elementwise over scalars or arrays (the
     tuning scores stored records with the same function ``verify`` uses)."""
@@ -135,6 +135,6 @@ def checks(inlier_ratio, gicp_error, coarse_ok, num_correspondence_inliers,
 
 def verify(result: RegistrationResult, config: VerificationConfig = VerificationConfig()) -> Verdict:
     """Accept or reject one registration (see the module docstring)."""
-    inl, chi, coarse = (bool(x) for x in checks(result.inlier_ratio, result.gicp_error, result.coarse_ok,
+    inl, chi, coarse = (bool(x) for x in threshold_checks(result.inlier_ratio, result.gicp_error, result.coarse_ok,
                                                 result.num_correspondence_inliers, config))
     return Verdict(inl and chi and coarse, inl, chi, coarse)
