@@ -17,7 +17,7 @@ A registered candidate is rejected when
   ``overlap_inlier_ratio`` is set: a registration whose structure inlier ratio reaches it
   needs only a fit (the robust step's 3), because that much overlap after GICP is evidence
   on its own -- on validation world 100 the revisits the count rejected were driven the
-  opposite way, registered to within centimetres with inlier ratios of 0.6-0.8, yet kept
+  opposite way, registered to within centimetres with inlier ratios of 0.4-0.8, yet kept
   only 1-9 consistent descriptor matches (descriptors are least alike across a 180 deg turn).
 
 How the thresholds were chosen is in :data:`VerificationConfig`'s docstring.
