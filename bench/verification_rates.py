@@ -89,11 +89,12 @@ def collect(seeds: list[int], describer, sensor: str, radius: float, pairs: int,
     return {k: v[keep] for k, v in R.items()}
 
 
-def report(R: dict[str, np.ndarray], verification: VerificationConfig) -> dict:
+def report(R: dict[str, np.ndarray], verification: VerificationConfig, chi: np.ndarray) -> dict:
     """``tuning.rates`` plus loop acceptance per distance bin, and what separates wrong poses
-    from right ones (the numbers the overlap rule stands on)."""
-    out = rates(R, DEFAULT_CALIBRATION, verification)
-    acc = accepted(R, chi2_gate(R, DEFAULT_CALIBRATION), verification)
+    from right ones (the numbers the overlap rule stands on). ``chi``: the records'
+    ``chi2_gate`` under the shipped calibration."""
+    out = rates(R, DEFAULT_CALIBRATION, verification, chi=chi)
+    acc = accepted(R, chi, verification)
     wrong_pose = wrongly_posed(R)
     loop = R["kind"] == "loop"
     ratio = R["inlier_ratios"][:, 1]
@@ -136,19 +137,21 @@ def main() -> None:
 
     describer = make_describer(args.describer, args.weights, args.threads)
     verification = VerificationConfig.for_describer(args.describer)
-    records = args.records if args.records is None or args.records.suffix == ".npz" else args.records.with_suffix(
-        args.records.suffix + ".npz")   # numpy would add it anyway
+    records = args.records
+    if records is not None and records.suffix != ".npz":
+        records = Path(f"{records}.npz")   # the name numpy writes anyway
     settings = json.dumps(dict(describer=args.describer, weights=args.weights, sensor=args.sensor,
                                radius=args.radius, pairs=args.pairs), sort_keys=True)
     t0 = time.perf_counter()
     R = collect(seeds, describer, args.sensor, args.radius, args.pairs, records, settings)
-    r = report(R, verification)
+    chi = chi2_gate(R, DEFAULT_CALIBRATION)   # a per-record loop: once for both rows
+    r = report(R, verification, chi)
     seconds = time.perf_counter() - t0
     print(f"\n## Verification, {args.describer}, {args.sensor}, loops <= {args.radius:g} m, worlds {args.seeds} "
           f"({seconds:.0f} s)\n\nthresholds {verification}\n")
     rows = [("shipped", r)]
     if verification.overlap_inlier_ratio is not None:   # what the overlap rule adds, from the same records
-        rows.append(("without the overlap rule", report(R, replace(verification, overlap_inlier_ratio=None))))
+        rows.append(("without the overlap rule", report(R, replace(verification, overlap_inlier_ratio=None), chi)))
     print("| thresholds | loop pairs | kept | wrong candidates | rejected | hard ones rejected "
           "| accepted with a wrong pose |")
     print("|---|---|---|---|---|---|---|")

@@ -171,9 +171,10 @@ def wrongly_posed(R: dict[str, np.ndarray]) -> np.ndarray:
 
 
 def rates(R: dict[str, np.ndarray], cal: InformationCalibration, v: VerificationConfig,
-          radius_index: int = 1) -> dict[str, float]:
-    """Acceptance of loops, rejection of wrong candidates, and wrong poses among the accepted."""
-    acc = accepted(R, chi2_gate(R, cal), v, radius_index)
+          radius_index: int = 1, chi: np.ndarray | None = None) -> dict[str, float]:
+    """Acceptance of loops, rejection of wrong candidates, and wrong poses among the accepted.
+    ``chi``: the records' ``chi2_gate`` under ``cal`` when the caller has it already."""
+    acc = accepted(R, chi2_gate(R, cal) if chi is None else chi, v, radius_index)
     loop = R["kind"] == "loop"
     wrong_pose = wrongly_posed(R)
     hard = R["kind"] == "hard"
