@@ -116,10 +116,12 @@ def simulated(work: Path, spec: dict) -> Path:
 # ---- methods -----------------------------------------------------------------------------------
 
 def run_engine(method: str, seq: Path, out: Path, describer, register: bool,  # noqa: ANN001
-               register_top: int = 1, loop_radius: float | None = None, track_loops: int = 0) -> dict:
+               register_top: int = 1, loop_radius: float | None = None, track_loops: int = 0,
+               track_prior: bool = True) -> dict:
     cfg = DetectLoopsConfig(describer=method, engine=EngineConfig(exclude=EXCLUDE, register=register,
                                                                   register_top=register_top,
-                                                                  loop_radius=loop_radius, track_loops=track_loops))
+                                                                  loop_radius=loop_radius, track_loops=track_loops,
+                                                                  track_prior=track_prior))
     s = detect_loops(seq, out, cfg, describer=describer)
     return {"ms_per_scan": s.per_scan_ms, "stages_ms": {k: v["median"] for k, v in s.timings_ms.items()},
             "accepted": s.accepted, "registered": s.registered}
@@ -217,6 +219,9 @@ def main() -> None:
                     "registration puts the match within this many metres (EngineConfig.loop_radius)")
     ap.add_argument("--track-loops", type=int, default=0, help="engine: after a verified loop to frame m, a "
                     "query none of whose candidates verifies also tries frames m-W..m+W (EngineConfig.track_loops)")
+    ap.add_argument("--no-track-prior", dest="track_prior", action="store_false", help="engine: track loops "
+                    "through the descriptors only, not first by GICP from the previous loop's pose "
+                    "(EngineConfig.track_prior)")
     args = ap.parse_args()
     if args.frames < 600:
         log(f"note: --frames {args.frames} < 600, shorter than the benchmark's protocol")
@@ -265,7 +270,7 @@ def main() -> None:
                 per[name] = run_mapclosures(seq, out, mc)
             else:
                 per[name] = run_engine(name, seq, out, describers[name], not args.no_register, args.register_top,
-                                       args.loop_radius, args.track_loops)
+                                       args.loop_radius, args.track_loops, args.track_prior)
             files.append(out)
             names.append(name)
             if name in ("fpfh", "pinnet") and not args.no_register:
@@ -300,7 +305,7 @@ def main() -> None:
     report = {"protocol": {"exclude": EXCLUDE, "radius_m": 5.0, "split": "evaluation (world seeds 200-299)",
                            "frames": args.frames, "register": not args.no_register, "threads": args.threads,
                            "register_top": args.register_top, "loop_radius": args.loop_radius,
-                           "track_loops": args.track_loops},
+                           "track_loops": args.track_loops, "track_prior": args.track_prior},
               "sequences": seq_reports, "methods": agg, "wall_s": round(time.perf_counter() - t_start, 1)}
     table = markdown(report)
     print(table)

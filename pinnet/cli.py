@@ -273,6 +273,10 @@ def detect_loops(
                                     help="When the previous frame reported a verified loop to frame m and no "
                                          "candidate of this one verifies, also register the stored frames "
                                          "m-W..m+W (beyond the paper; 0: off)."),
+    track_prior: bool = typer.Option(True, "--track-prior/--no-track-prior",
+                                     help="With --track-loops: register those frames by GICP from the pose the "
+                                          "previous loop and one odometry step predict first, through the "
+                                          "descriptors only when none verifies."),
     threads: int = typer.Option(2, "--threads", min=1, help="Threads for the describer."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
@@ -290,7 +294,7 @@ def detect_loops(
                                 threads=threads,
                                 engine=EngineConfig(exclude=exclude, k_shortlist=shortlist, register=not no_register,
                                                     register_top=register_top, loop_radius=loop_radius,
-                                                    track_loops=track_loops))
+                                                    track_loops=track_loops, track_prior=track_prior))
         summary = run(seq, out, cfg, progress=not quiet)
     except (DescriberUnavailable, DatasetError, ValueError) as exc:
         raise _batch_failure(exc) from None

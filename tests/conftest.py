@@ -720,27 +720,65 @@ def revisit_sequence(tmp_path_factory, town_world):
     frames 3 and 12 from 1 m aside and turned 10 deg. Its poses.txt is garbage (any tool that
     parses it fails); the real GT (KITTI format, identity calib) is in a separate folder.
     Returns a namespace: seq, gt (folders), poses (32, 4, 4) LiDAR GT, planted {30: 3, 31: 12}."""
-    import shutil
     from types import SimpleNamespace
 
     import numpy as np
 
-    from pinnet.datasets import KittiWriter
-    from pinnet.simulator import SimulationConfig, plan_fleet, sensor_profile
-    from pinnet.simulator.lidar import LidarSimulator
+    drive = _town_drive_300(town_world)[::10]
+    planted = {30: 3, 31: 12}
+    world_poses = np.concatenate([drive, np.stack([drive[b] @ _aside() for b in planted.values()])])
+    seq, gt, rel = _write_revisits(town_world, world_poses, tmp_path_factory.mktemp("revisit_sequence"))
+    return SimpleNamespace(seq=seq, gt=gt, poses=rel, planted=planted)
 
-    cfg = SimulationConfig(world_seed=3, style="town", robots=1, frames=300, sensor="vlp16")
-    drive = next(iter(plan_fleet(town_world, cfg).values()))[::10]
+
+@pytest.fixture(scope="session")
+def followed_revisit(tmp_path_factory, town_world):
+    """A 13-frame VLP-16 sequence: frames 0-9 every 10th pose of the 300-frame drive (3-6 m
+    apart), then frames 10-12 re-drive poses 20, 23 and 26 of it (~1.5 m apart, at 10 Hz
+    speed) 1 m aside and turned 10 deg, so queries 10-12 revisit stored frames 2-3 one short
+    step after another. Layout and namespace as ``revisit_sequence`` (planted {10: 2})."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    full = _town_drive_300(town_world)
+    world_poses = np.concatenate([full[::10][:10], np.stack([full[k] @ _aside() for k in (20, 23, 26)])])
+    seq, gt, rel = _write_revisits(town_world, world_poses, tmp_path_factory.mktemp("followed_revisit"))
+    return SimpleNamespace(seq=seq, gt=gt, poses=rel, planted={10: 2})
+
+
+def _town_drive_300(world):
+    from pinnet.simulator import SimulationConfig, plan_fleet
+
+    return next(iter(plan_fleet(world, SimulationConfig(world_seed=3, style="town", robots=1, frames=300,
+                                                        sensor="vlp16")).values()))
+
+
+def _aside():
+    """1 m aside and turned 10 deg: a revisit's pose relative to the first visit's."""
+    import numpy as np
+
     yaw = np.deg2rad(10.0)
     aside = np.eye(4)
     aside[:3, :3] = [[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]]
     aside[:3, 3] = [0.6, 0.8, 0.0]
-    planted = {30: 3, 31: 12}
-    world_poses = np.concatenate([drive, np.stack([drive[b] @ aside for b in planted.values()])])
+    return aside
+
+
+def _write_revisits(world, world_poses, root):
+    """VLP-16 scans at ``world_poses`` written as a KITTI-layout sequence whose poses.txt is
+    garbage; the real GT (KITTI format, identity calib) in a separate folder. (seq, gt, poses)."""
+    import shutil
+
+    import numpy as np
+
+    from pinnet.datasets import KittiWriter
+    from pinnet.simulator import sensor_profile
+    from pinnet.simulator.lidar import LidarSimulator
+
     rel = np.linalg.inv(world_poses[0]) @ world_poses
-    root = tmp_path_factory.mktemp("revisit_sequence")
     seq, gt = root / "seq", root / "gt"
-    lidar = LidarSimulator(town_world, sensor_profile("vlp16"))
+    lidar = LidarSimulator(world, sensor_profile("vlp16"))
     with KittiWriter(seq) as writer:
         for i, pose in enumerate(world_poses):
             writer.add(lidar.scan(pose, i * 1.0, i, np.random.default_rng([3, i])), rel[i], i * 1.0)
@@ -748,7 +786,7 @@ def revisit_sequence(tmp_path_factory, town_world):
     shutil.move(seq / "poses.txt", gt / "poses.txt")
     shutil.copy(seq / "calib.txt", gt / "calib.txt")
     (seq / "poses.txt").write_text("ground truth must not be read by detect-loops / register-pairs\n")
-    return SimpleNamespace(seq=seq, gt=gt, poses=rel, planted=planted)
+    return seq, gt, rel
 
 
 # ---------------------------------------------------------------------------------------------

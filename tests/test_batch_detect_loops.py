@@ -260,7 +260,8 @@ def test_loop_tracking_recovers_a_revisit_retrieval_misses_right_after_a_found_o
     for track in (0, 1):
         out = tmp_path / f"track{track}.jsonl"
         cfg = DetectLoopsConfig(describer="fpfh", threads=1,
-                                engine=EngineConfig(exclude=3, register_top=2, loop_radius=5.0, track_loops=track))
+                                engine=EngineConfig(exclude=3, register_top=2, loop_radius=5.0, track_loops=track,
+                                                    track_prior=False))
         detect_loops(folder, out, cfg, progress=False)
         found[track] = {d["query"]: d for d in map(json.loads, out.read_text().splitlines())}
     assert found[0][10]["match"] == 2 and found[0][11]["match"] is None
@@ -272,8 +273,53 @@ def test_loop_tracking_recovers_a_revisit_retrieval_misses_right_after_a_found_o
     misses.update({10, 11})
     out = tmp_path / "chain.jsonl"
     detect_loops(folder, out, DetectLoopsConfig(describer="fpfh", threads=1, engine=EngineConfig(
-        exclude=3, register_top=2, loop_radius=5.0, track_loops=1)), progress=False)
+        exclude=3, register_top=2, loop_radius=5.0, track_loops=1, track_prior=False)), progress=False)
     chain = {d["query"]: d for d in map(json.loads, out.read_text().splitlines())}
     assert chain[10]["match"] is None and chain[11]["match"] is None and chain[12]["match"] == 4
     with pytest.raises(ValueError, match="track_loops"):
         EngineConfig(register=False, track_loops=1)
+
+
+class _NoisyDescriptors:
+    """A describer whose descriptors for the given frames (in call order) are noise: the
+    place is seen, the descriptors do not say so (as across a 180 deg turn, where they match least)."""
+
+    def __init__(self, inner, frames) -> None:  # noqa: ANN001
+        self.inner, self.frames, self.calls = inner, set(frames), 0
+        self.name, self.dim, self.max_keypoints = inner.name, inner.dim, inner.max_keypoints
+
+    def describe(self, points):  # noqa: ANN001, ANN201
+        from dataclasses import replace
+
+        d = self.inner.describe(points)
+        frame, self.calls = self.calls, self.calls + 1
+        if frame in self.frames:
+            noise = np.random.default_rng(frame).normal(size=d.descriptors.shape).astype(np.float32)
+            d = replace(d, descriptors=noise / np.linalg.norm(noise, axis=1, keepdims=True))
+        return d
+
+
+@pytest.mark.timeout(240)
+def test_prior_tracking_follows_a_revisit_whose_descriptors_no_longer_match(followed_revisit, tmp_path):
+    """Query 10 revisits frame 2 and is found (there or one frame off). Queries 11 and 12 (the
+    next steps of that revisit) get noise descriptors: neither retrieval nor descriptor
+    registration can place them, so descriptor tracking reports nothing. With track_prior the loop is followed by GICP from the
+    previous loop's pose and one odometry step: both are reported, verified, with T right under GT."""
+    from pinnet.batch.describers import make_describer
+    from pinnet.batch.detect_loops import DetectLoopsConfig, detect_loops
+    from pinnet.batch.engine import EngineConfig
+
+    P = followed_revisit.poses
+    found = {}
+    for prior in (False, True):
+        out = tmp_path / f"prior{prior}.jsonl"
+        engine = EngineConfig(exclude=3, register_top=2, loop_radius=5.0, track_loops=1, track_prior=prior)
+        detect_loops(followed_revisit.seq, out, DetectLoopsConfig(describer="fpfh", engine=engine), progress=False,
+                     describer=_NoisyDescriptors(make_describer("fpfh", threads=1), {11, 12}))
+        found[prior] = {d["query"]: d for d in map(json.loads, out.read_text().splitlines())}
+    assert found[False][11]["match"] is None and found[False][12]["match"] is None
+    for prior, query in ((False, 10), (True, 10), (True, 11), (True, 12)):
+        d = found[prior][query]
+        assert d["accepted"] is True and d["match"] in (1, 2, 3, 4), d
+        re, te = registration_errors(np.reshape(d["T"], (4, 4)), np.linalg.inv(P[d["match"]]) @ P[query])
+        assert re[0] < 1.0 and te[0] < 0.2, (query, d["match"], re, te)

@@ -19,7 +19,11 @@ write one JSON line per query frame (DESIGN.md "Contracts"):
   ``EngineConfig.track_loops`` = W, a query none of whose candidates verifies (within R when
   set) after a query that reported a verified loop to frame m also registers the stored
   frames m - W .. m + W and reports the first of them (by d(P, Q)) the same rule takes;
-  ``distance`` is then that frame's d(P, Q) from its registration. ``T`` is null with
+  ``distance`` is then that frame's d(P, Q) from its registration. With
+  ``EngineConfig.track_prior`` those frames are first registered by GICP from the pose the
+  previous loop and one odometry step (GICP between the two queries' scans) predict, nearest
+  first, and accepted on geometry alone (:mod:`pinnet.registration.prior`); the descriptor
+  registration of the window runs only when none of them verifies. ``T`` is null with
   ``register=False`` and always for ``scancontext`` (it estimates a yaw, not a pose).
 * ``accepted``: the engine's verification verdict on that registration (an extra field the
   contract's readers ignore); null when not registered. The place-recognition metrics use
@@ -45,11 +49,10 @@ from typing import Any
 import numpy as np
 
 from pinnet.batch.describers import LocalDescriber, make_describer
-from pinnet.batch.engine import ROBOT, EngineConfig, LoopEngine
+from pinnet.batch.engine import EngineConfig, LoopEngine, TrackedLoop, unretrieved
 from pinnet.batch.jsonl import JsonLinesWriter, finite_or_none, transform_list
 from pinnet.batch.scans import open_scans
 from pinnet.batch.timing import StageTimer
-from pinnet.retrieval import Candidate
 
 __all__ = ["DETECT_METHODS", "DetectLoopsConfig", "DetectLoopsSummary", "choose_registration", "detect_loops"]
 
@@ -149,13 +152,8 @@ def _local(seq, out: Path, local: LocalDescriber, cfg: EngineConfig, progress: b
                         regs, errors = _register_candidates(engine, i, desc, cands, load)
                         k = _pick(regs, cfg.loop_radius)
                         if cfg.track_loops and last_loop is not None and (k is None or not regs[k][1].verdict.accepted):
-                            near = engine.near_frames(last_loop, i, cfg.track_loops, {c.frame_index for c in cands})
-                            tracked, more_errors = _register_frames(engine, i, desc, near, load)
+                            k, more_errors = _track(engine, i, desc, cands, last_loop, regs, k, load)
                             errors += more_errors
-                            t = _pick(tracked, cfg.loop_radius)
-                            if t is not None and tracked[t][1].verdict.accepted:
-                                k = len(regs) + t
-                            regs += tracked
                     if regs:
                         registered += 1                 # queries registered, like accepted
                         if k is None:
@@ -168,7 +166,7 @@ def _local(seq, out: Path, local: LocalDescriber, cfg: EngineConfig, progress: b
                         cand = None
                     if errors:
                         error = "; ".join(errors)
-                last_loop = cand.frame_index if cand is not None and verdict else None
+                last_loop = TrackedLoop(i, cand.frame_index, T) if cand is not None and verdict else None
                 matched += cand is not None
                 engine.add(i, desc)
                 line = {"query": i, "match": None if cand is None else cand.frame_index,
@@ -200,12 +198,41 @@ def _register_candidates(engine: LoopEngine, frame: int, desc, cands, load) -> t
     return regs, errors
 
 
+def _track(engine: LoopEngine, i: int, desc, cands, last: TrackedLoop, regs: list, k: int | None,  # noqa: ANN001
+           load) -> tuple[int | None, list[str]]:  # noqa: ANN001
+    """Loop tracking (EngineConfig.track_loops / track_prior): register the stored frames near
+    the previous query's loop -- from its pose first with ``track_prior``, then through the
+    descriptors -- append them to ``regs`` and return the index there of the one reported
+    (``k`` when none verifies) and the errors."""
+    cfg = engine.config
+    errors: list[str] = []
+    if cfg.track_prior:
+        try:
+            followed = engine.follow(i, desc, last, cfg.track_loops, load)
+        except ValueError as exc:       # a scan near the loop became unreadable
+            followed = []
+            errors.append(f"cannot follow the loop to frame {last.match_frame}: {exc}")
+        t = _append_verified(regs, followed, cfg.loop_radius)
+        if t is not None:
+            return t, errors
+    near = engine.near_frames(last.match_frame, i, cfg.track_loops, {c.frame_index for c in cands})
+    tracked, more = _register_frames(engine, i, desc, near, load)
+    t = _append_verified(regs, tracked, cfg.loop_radius)
+    return (k if t is None else t), errors + more
+
+
+def _append_verified(regs: list, tracked: list, loop_radius: float | None) -> int | None:
+    """Append ``tracked`` to ``regs``; the index in ``regs`` of the one the rule picks, if it verified."""
+    t = _pick(tracked, loop_radius)
+    found = t is not None and tracked[t][1].verdict.accepted
+    regs += tracked
+    return len(regs) - len(tracked) + t if found else None
+
+
 def _register_frames(engine: LoopEngine, frame: int, desc, frames: Sequence[int], load) -> tuple[list, list[str]]:  # noqa: ANN001
     """:func:`_register_candidates` for stored frames retrieval did not propose (loop tracking):
     each becomes a candidate with its registration's d(P, Q), best first, as retrieved ones are."""
-    nothing = (np.zeros((0, 2), np.int64), np.zeros(0, np.float32))
-    cands = [Candidate(f, ROBOT, f, float("nan"), float("nan"), *nothing) for f in frames]
-    regs, errors = _register_candidates(engine, frame, desc, cands, load)
+    regs, errors = _register_candidates(engine, frame, desc, [unretrieved(f) for f in frames], load)
     regs = [(replace(c, distance=float(r.result.descriptor_distance)), r) for c, r in regs]
     return sorted(regs, key=lambda cr: cr[0].distance), errors
 

@@ -34,6 +34,7 @@ import numpy as np
 from pinnet.description import Description
 from pinnet.registration import (
     PreparedCloud,
+    inter_scan_distance,
     RegistrationConfig,
     RegistrationResult,
     Verdict,
@@ -42,12 +43,13 @@ from pinnet.registration import (
     register,
     verify,
 )
+from pinnet.registration.prior import PriorCheck, refine_from_prior, step_between, verify_from_prior
 from pinnet.retrieval import Candidate, DatabaseConfig, DescriptorDatabase
 from pinnet.retrieval.compression import CompressionConfig
 from pinnet.retrieval.global_key import GlobalKeyConfig
 from pinnet.retrieval.index import IndexConfig
 
-__all__ = ["EngineConfig", "LoopEngine", "Registered", "database_config"]
+__all__ = ["EngineConfig", "LoopEngine", "Registered", "TrackedLoop", "database_config", "unretrieved"]
 
 ROBOT = "seq"  # one sequence = one robot in the database's filters
 
@@ -82,6 +84,14 @@ class EngineConfig:
     # the descriptors rank below the shortlist, right after one that was found; every reported
     # loop is still a verified registration. 0: off (the paper's retrieval only).
     track_loops: int = 0
+    # Follow a tracked revisit by geometry first (ours; only with track_loops): the frames
+    # m - w .. m + w are registered by GICP from the pose the previous loop and one odometry
+    # step predict (:mod:`pinnet.registration.prior`), with no descriptors; only when none of
+    # those verifies are they registered through the descriptors as above. On validation
+    # world 100 (opposite-direction revisits) it found 152 of 153 revisits against 140,
+    # every pose within 7 mm / 0.03 deg (docs/RESULTS.md). False: descriptors only.
+    track_prior: bool = True
+    prior_check: PriorCheck = field(default_factory=PriorCheck)
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
     verification: VerificationConfig | None = None   # None: VerificationConfig.for_describer(describer)
     cloud_cache: int = 16           # prepared clouds kept (LRU) for repeated matches
@@ -120,6 +130,20 @@ class Registered:
     @property
     def T(self) -> np.ndarray:  # noqa: N802 - the contract's name
         return self.result.T
+
+
+def unretrieved(frame: int, distance: float = float("nan")) -> Candidate:
+    """A stored frame as a candidate that retrieval did not propose (loop tracking looks there)."""
+    return Candidate(frame, ROBOT, frame, distance, float("nan"), np.zeros((0, 2), np.int64), np.zeros(0, np.float32))
+
+
+@dataclass(frozen=True)
+class TrackedLoop:
+    """A verified loop the next query may follow: ``T`` is match-from-query."""
+
+    query_frame: int
+    match_frame: int
+    T: np.ndarray
 
 
 class LoopEngine:
@@ -181,3 +205,27 @@ class LoopEngine:
         result = register(query, target, self.cloud(query_frame, load_scan), self.cloud(match_frame, load_scan),
                           self.config.registration)
         return Registered(result, verify(result, self.verification))
+
+    def follow(self, query_frame: int, query: Description, last: TrackedLoop, width: int,
+               load_scan: Callable[[int], np.ndarray]) -> list[tuple[Candidate, Registered]]:
+        """Register the query onto the stored frames within ``width`` of the loop it follows, each
+        by GICP from the pose that loop and one odometry step predict (EngineConfig.track_prior),
+        nearest registered translation first. Empty when a step does not converge."""
+        reg = self.config.registration
+        here = self.cloud(query_frame, load_scan)
+        step = step_between(here, self.cloud(last.query_frame, load_scan), reg.gicp)   # prev-from-query
+        if step is None:
+            return []
+        prior = last.T @ step                                                       # m-from-query
+        out = []
+        for frame in self.near_frames(last.match_frame, query_frame, width):
+            target = self.cloud(frame, load_scan)
+            to_frame = np.eye(4) if frame == last.match_frame else step_between(
+                self.cloud(last.match_frame, load_scan), target, reg.gicp)
+            if to_frame is None:
+                continue
+            result = refine_from_prior(here, target, to_frame @ prior, reg)
+            stored = self.database.description(frame)
+            d = inter_scan_distance(query.descriptors, stored.descriptors, reg.s)
+            out.append((unretrieved(frame, d), Registered(result, verify_from_prior(result, self.verification, self.config.prior_check))))
+        return sorted(out, key=lambda cr: float(np.linalg.norm(cr[1].T[:3, 3])))
