@@ -733,16 +733,18 @@ def revisit_sequence(tmp_path_factory, town_world):
 
 @pytest.fixture(scope="session")
 def followed_revisit(tmp_path_factory, town_world):
-    """A 13-frame VLP-16 sequence: frames 0-9 every 10th pose of the 300-frame drive (3-6 m
-    apart), then frames 10-12 re-drive poses 20, 23 and 26 of it (~1.5 m apart, at 10 Hz
-    speed) 1 m aside and turned 10 deg, so queries 10-12 revisit stored frames 2-3 one short
-    step after another. Layout and namespace as ``revisit_sequence`` (planted {10: 2})."""
+    """A 13-frame VLP-16 sequence: frames 0-9 are poses 0, 30, 60, 62, 64, 66, 100, 130, 160,
+    190 of the 300-frame 10 Hz drive (frames 2-5 ~1.2 m apart at its 6 m/s, the rest 15-20 m),
+    then frames 10-12 re-drive poses 61, 63 and 65 1 m aside and turned 10 deg, so queries
+    10-12 revisit stored frames 2-5 one short step after another. Layout and namespace as
+    ``revisit_sequence`` (planted {10: 2})."""
     from types import SimpleNamespace
 
     import numpy as np
 
     full = _town_drive_300(town_world)
-    world_poses = np.concatenate([full[::10][:10], np.stack([full[k] @ _aside() for k in (20, 23, 26)])])
+    stored = [0, 30, 60, 62, 64, 66, 100, 130, 160, 190]
+    world_poses = np.concatenate([full[stored], np.stack([full[k] @ _aside() for k in (61, 63, 65)])])
     seq, gt, rel = _write_revisits(town_world, world_poses, tmp_path_factory.mktemp("followed_revisit"))
     return SimpleNamespace(seq=seq, gt=gt, poses=rel, planted={10: 2})
 

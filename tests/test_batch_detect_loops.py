@@ -235,12 +235,15 @@ def test_with_a_loop_radius_a_query_whose_registrations_all_fail_reports_no_loop
         DetectLoopsConfig(describer="scancontext", engine=EngineConfig(loop_radius=5.0))
 
 
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("prior", [False, True])
 def test_loop_tracking_recovers_a_revisit_retrieval_misses_right_after_a_found_one(revisit_sequence, tmp_path,
-                                                                                 monkeypatch):
+                                                                                 monkeypatch, prior):
     """Frames 10-12 re-drive frames 2-4; retrieval is made to miss frame 11's revisit. Without
     tracking it reports no loop; with --track-loops the previous query's verified loop (10 -> 2)
-    leads to frame 3, registered and verified. A query after one without a loop tracks nothing."""
+    leads to frame 3, registered and verified. A query after one without a loop tracks nothing.
+    The same with track_prior (default): whether or not a step between these frames, 3-6 m
+    apart, is trusted, frame 11 is found the same."""
     from pinnet.batch.detect_loops import DetectLoopsConfig, detect_loops
     from pinnet.batch.engine import EngineConfig, LoopEngine
 
@@ -261,7 +264,7 @@ def test_loop_tracking_recovers_a_revisit_retrieval_misses_right_after_a_found_o
         out = tmp_path / f"track{track}.jsonl"
         cfg = DetectLoopsConfig(describer="fpfh", threads=1,
                                 engine=EngineConfig(exclude=3, register_top=2, loop_radius=5.0, track_loops=track,
-                                                    track_prior=False))
+                                                    track_prior=prior))
         detect_loops(folder, out, cfg, progress=False)
         found[track] = {d["query"]: d for d in map(json.loads, out.read_text().splitlines())}
     assert found[0][10]["match"] == 2 and found[0][11]["match"] is None
@@ -273,7 +276,7 @@ def test_loop_tracking_recovers_a_revisit_retrieval_misses_right_after_a_found_o
     misses.update({10, 11})
     out = tmp_path / "chain.jsonl"
     detect_loops(folder, out, DetectLoopsConfig(describer="fpfh", threads=1, engine=EngineConfig(
-        exclude=3, register_top=2, loop_radius=5.0, track_loops=1, track_prior=False)), progress=False)
+        exclude=3, register_top=2, loop_radius=5.0, track_loops=1, track_prior=prior)), progress=False)
     chain = {d["query"]: d for d in map(json.loads, out.read_text().splitlines())}
     assert chain[10]["match"] is None and chain[11]["match"] is None and chain[12]["match"] == 4
     with pytest.raises(ValueError, match="track_loops"):
@@ -320,6 +323,33 @@ def test_prior_tracking_follows_a_revisit_whose_descriptors_no_longer_match(foll
     assert found[False][11]["match"] is None and found[False][12]["match"] is None
     for prior, query in ((False, 10), (True, 10), (True, 11), (True, 12)):
         d = found[prior][query]
-        assert d["accepted"] is True and d["match"] in (1, 2, 3, 4), d
+        assert d["accepted"] is True and d["match"] in (2, 3, 4, 5), d
+        assert d.get("followed", False) == (query > 10), d
         re, te = registration_errors(np.reshape(d["T"], (4, 4)), np.linalg.inv(P[d["match"]]) @ P[query])
         assert re[0] < 1.0 and te[0] < 0.2, (query, d["match"], re, te)
+
+
+@pytest.mark.timeout(240)
+def test_following_predicts_each_window_frames_pose_from_the_loop_and_odometry(followed_revisit):
+    """LoopEngine.follow from a loop 10 -> 3: every stored frame near 3 (steps of ~1.2 m) gets a
+    prior -- loop pose, query step, stored step composed -- within a few cm of the truth before
+    GICP, and GICP lands on it; frame 1, ~17 m from frame 3, gets no trusted step and is left out."""
+    from pinnet.batch.describers import make_describer
+    from pinnet.batch.engine import EngineConfig, LoopEngine, TrackedLoop
+    from pinnet.datasets import load_scan
+
+    P = followed_revisit.poses
+    scans = [load_scan(p) for p in sorted((followed_revisit.seq / "velodyne").glob("*.bin"))]
+    fpfh = make_describer("fpfh", threads=1)
+    engine = LoopEngine(fpfh.dim, fpfh.max_keypoints, EngineConfig(exclude=3, track_loops=2), "fpfh")
+    for k in range(8):
+        engine.add(k, fpfh.describe(scans[k]))
+    loop = TrackedLoop(10, 3, np.linalg.inv(P[3]) @ P[10])
+    followed, errors = engine.follow(11, fpfh.describe(scans[11]), loop, 2, scans.__getitem__)
+    assert not errors and {c.frame_index for c, _ in followed} == {2, 3, 4, 5}
+    for cand, reg in followed:
+        truth = np.linalg.inv(P[cand.frame_index]) @ P[11]
+        re, te = registration_errors(reg.result.T_coarse, truth)
+        assert re[0] < 0.5 and te[0] < 0.1, (cand.frame_index, re, te)        # the prior itself
+        re, te = registration_errors(reg.T, truth)
+        assert re[0] < 0.5 and te[0] < 0.05 and reg.verdict.accepted and reg.followed, (cand.frame_index, re, te)

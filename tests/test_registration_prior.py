@@ -14,7 +14,7 @@ from pinnet.registration.prior import PriorCheck, refine_from_prior, step_betwee
 
 @pytest.fixture(scope="module")
 def clouds(followed_revisit):
-    return {k: prepare_cloud(load_scan(followed_revisit.seq / "velodyne" / f"{k:06d}.bin")) for k in (2, 8, 10, 11)}
+    return {k: prepare_cloud(load_scan(followed_revisit.seq / "velodyne" / f"{k:06d}.bin")) for k in (1, 3, 10, 11, 8, 2)}
 
 
 def _gt(followed_revisit, target, source):
@@ -22,11 +22,14 @@ def _gt(followed_revisit, target, source):
     return np.linalg.inv(P[target]) @ P[source]
 
 
-def test_step_between_consecutive_scans_recovers_their_motion(followed_revisit, clouds):
-    T = step_between(clouds[11], clouds[10])
+def test_step_between_nearby_scans_recovers_their_motion_and_refuses_far_ones(followed_revisit, clouds):
+    T = step_between(clouds[11], clouds[10])                # ~1.2 m
     assert T is not None
     re, te = registration_errors(T, _gt(followed_revisit, 10, 11))
     assert re[0] < 0.5 and te[0] < 0.1, (re, te)
+    # ~17 m apart: GICP from the identity converges to a wrong step that leaves little overlap
+    assert np.linalg.norm(_gt(followed_revisit, 1, 3)[:3, 3]) > 10
+    assert step_between(clouds[3], clouds[1]) is None
 
 
 def test_a_prior_near_the_truth_is_refined_and_accepted(followed_revisit, clouds):

@@ -19,11 +19,12 @@ write one JSON line per query frame (DESIGN.md "Contracts"):
   ``EngineConfig.track_loops`` = W, a query none of whose candidates verifies (within R when
   set) after a query that reported a verified loop to frame m also registers the stored
   frames m - W .. m + W and reports the first of them (by d(P, Q)) the same rule takes;
-  ``distance`` is then that frame's d(P, Q) from its registration. With
-  ``EngineConfig.track_prior`` those frames are first registered by GICP from the pose the
-  previous loop and one odometry step (GICP between the two queries' scans) predict, nearest
-  first, and accepted on geometry alone (:mod:`pinnet.registration.prior`); the descriptor
-  registration of the window runs only when none of them verifies. ``T`` is null with
+  ``distance`` is then that frame's d(P, Q). With ``EngineConfig.track_prior`` those frames
+  are first registered by GICP from the pose the previous loop and one odometry step (GICP
+  between the two queries' scans) predict, nearest first, and accepted on geometry alone
+  (:mod:`pinnet.registration.prior`); such a line carries ``"followed": true``. The
+  descriptor registration of the window runs only when none of them verifies; ``rejected``
+  then counts the registrations of both. ``T`` is null with
   ``register=False`` and always for ``scancontext`` (it estimates a yaw, not a pose).
 * ``accepted``: the engine's verification verdict on that registration (an extra field the
   contract's readers ignore); null when not registered. The place-recognition metrics use
@@ -126,7 +127,7 @@ def _local(seq, out: Path, local: LocalDescriber, cfg: EngineConfig, progress: b
     engine = LoopEngine(local.dim, local.max_keypoints, cfg, local.name)
     timer = StageTimer()
     matched = registered = accepted = 0
-    last_loop: int | None = None        # the previous query's verified match (loop tracking)
+    last_loop: TrackedLoop | None = None   # the previous query's verified loop (loop tracking)
     bar = _bar(len(seq), progress, f"detect-loops ({local.name})")
     try:
         with JsonLinesWriter(out) as writer:
@@ -143,7 +144,7 @@ def _local(seq, out: Path, local: LocalDescriber, cfg: EngineConfig, progress: b
                     cands = engine.best_matches(i, desc, cfg.register_top if cfg.register else 1)
                 cand = cands[0] if cands else None
                 T = verdict = rejected = None
-                error = None
+                error, followed = None, False
                 if cfg.register and (cands or last_loop is not None):
                     def load(k: int, scan=scan, i=i):  # noqa: ANN001, ANN202
                         return scan if k == i else seq[k]
@@ -160,7 +161,7 @@ def _local(seq, out: Path, local: LocalDescriber, cfg: EngineConfig, progress: b
                             cand, rejected = None, len(regs)
                         else:
                             cand, reg = regs[k]
-                            T, verdict = reg.T, reg.verdict.accepted
+                            T, verdict, followed = reg.T, reg.verdict.accepted, reg.followed
                             accepted += int(verdict)
                     elif cfg.loop_radius is not None:   # nothing registered: nothing verified to report
                         cand = None
@@ -176,6 +177,8 @@ def _local(seq, out: Path, local: LocalDescriber, cfg: EngineConfig, progress: b
                     line["error"] = error
                 if rejected is not None:
                     line["rejected"] = rejected
+                if followed:
+                    line["followed"] = True
                 writer.write(line)
                 if bar is not None:
                     bar.update(1)
@@ -208,10 +211,9 @@ def _track(engine: LoopEngine, i: int, desc, cands, last: TrackedLoop, regs: lis
     errors: list[str] = []
     if cfg.track_prior:
         try:
-            followed = engine.follow(i, desc, last, cfg.track_loops, load)
-        except ValueError as exc:       # a scan near the loop became unreadable
-            followed = []
-            errors.append(f"cannot follow the loop to frame {last.match_frame}: {exc}")
+            followed, errors = engine.follow(i, desc, last, cfg.track_loops, load)
+        except ValueError as exc:       # the loop's own scans became unreadable
+            followed, errors = [], [f"cannot follow the loop to frame {last.match_frame}: {exc}"]
         t = _append_verified(regs, followed, cfg.loop_radius)
         if t is not None:
             return t, errors

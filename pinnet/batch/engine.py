@@ -34,11 +34,11 @@ import numpy as np
 from pinnet.description import Description
 from pinnet.registration import (
     PreparedCloud,
-    inter_scan_distance,
     RegistrationConfig,
     RegistrationResult,
     Verdict,
     VerificationConfig,
+    inter_scan_distance,
     prepare_cloud,
     register,
     verify,
@@ -82,7 +82,8 @@ class EngineConfig:
     # (within loop_radius when set), the stored frames m - w .. m + w (w = track_loops) are
     # registered too and the same rule picks among them. It recovers revisits whose true frame
     # the descriptors rank below the shortlist, right after one that was found; every reported
-    # loop is still a verified registration. 0: off (the paper's retrieval only).
+    # loop is still a verified registration (with track_prior possibly verified on geometry
+    # alone). 0: off (the paper's retrieval only).
     track_loops: int = 0
     # Follow a tracked revisit by geometry first (ours; only with track_loops): the frames
     # m - w .. m + w are registered by GICP from the pose the previous loop and one odometry
@@ -126,6 +127,7 @@ class Registered:
 
     result: RegistrationResult
     verdict: Verdict
+    followed: bool = False      # registered from a tracked loop's pose, not from descriptors
 
     @property
     def T(self) -> np.ndarray:  # noqa: N802 - the contract's name
@@ -207,25 +209,31 @@ class LoopEngine:
         return Registered(result, verify(result, self.verification))
 
     def follow(self, query_frame: int, query: Description, last: TrackedLoop, width: int,
-               load_scan: Callable[[int], np.ndarray]) -> list[tuple[Candidate, Registered]]:
+               load_scan: Callable[[int], np.ndarray]) -> tuple[list[tuple[Candidate, Registered]], list[str]]:
         """Register the query onto the stored frames within ``width`` of the loop it follows, each
         by GICP from the pose that loop and one odometry step predict (EngineConfig.track_prior),
-        nearest registered translation first. Empty when a step does not converge."""
-        reg = self.config.registration
+        nearest registered translation first, and the errors of frames that could not be read.
+        A frame whose step from the loop's frame cannot be trusted (:func:`step_between`) is left
+        out; nothing is registered when the query's own step cannot."""
+        reg, check = self.config.registration, self.config.prior_check
         here = self.cloud(query_frame, load_scan)
-        step = step_between(here, self.cloud(last.query_frame, load_scan), reg.gicp)   # prev-from-query
+        step = step_between(here, self.cloud(last.query_frame, load_scan), reg, check)   # prev-from-query
         if step is None:
-            return []
+            return [], []
         prior = last.T @ step                                                       # m-from-query
-        out = []
+        out, errors = [], []
         for frame in self.near_frames(last.match_frame, query_frame, width):
-            target = self.cloud(frame, load_scan)
-            to_frame = np.eye(4) if frame == last.match_frame else step_between(
-                self.cloud(last.match_frame, load_scan), target, reg.gicp)
+            try:
+                target = self.cloud(frame, load_scan)
+                to_frame = np.eye(4) if frame == last.match_frame else step_between(
+                    self.cloud(last.match_frame, load_scan), target, reg, check)          # frame-from-m
+            except ValueError as exc:       # that scan became unreadable: the others still count
+                errors.append(f"cannot follow the loop to frame {frame}: {exc}")
+                continue
             if to_frame is None:
                 continue
             result = refine_from_prior(here, target, to_frame @ prior, reg)
-            stored = self.database.description(frame)
-            d = inter_scan_distance(query.descriptors, stored.descriptors, reg.s)
-            out.append((unretrieved(frame, d), Registered(result, verify_from_prior(result, self.verification, self.config.prior_check))))
-        return sorted(out, key=lambda cr: float(np.linalg.norm(cr[1].T[:3, 3])))
+            verdict = verify_from_prior(result, self.verification, check)
+            d = inter_scan_distance(query.descriptors, self.database.description(frame).descriptors, reg.s)
+            out.append((unretrieved(frame, d), Registered(result, verdict, followed=True)))
+        return sorted(out, key=lambda cr: float(np.linalg.norm(cr[1].T[:3, 3]))), errors

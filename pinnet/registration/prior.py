@@ -25,11 +25,11 @@ prior is accepted only on geometry:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .gicp import GicpConfig, PreparedCloud, gicp_refine, inlier_ratio
+from .gicp import PreparedCloud, gicp_refine, inlier_ratio
 from .pipeline import RegistrationConfig
 from .results import RegistrationResult
 from .se3 import invert, so3_log
@@ -37,8 +37,8 @@ from .verification import Verdict, VerificationConfig
 
 __all__ = ["PriorCheck", "refine_from_prior", "step_between", "verify_from_prior"]
 
-# Stages for steps between consecutive scans of one drive, from the identity: at 10 Hz a frame
-# moves ~0.5 m (up to 1-2 m at speed), past the refinement's single 1 m stage.
+# Stages for steps between nearby scans of one drive, from the identity: at 10 Hz a frame moves
+# ~0.5-0.9 m, and loop tracking steps up to a few frames -- past the refinement's single 1 m stage.
 STEP_STAGES = (2.0, 1.0)
 
 
@@ -49,17 +49,27 @@ class PriorCheck:
     max_shift: float = 1.0          # m, GICP pose from the prior
     max_turn: float = 5.0           # deg
     min_inlier_ratio: float | None = None   # None: the describer's VerificationConfig.min_inlier_ratio
+    # Structure overlap a step between two scans of one drive must leave (step_between).
+    # Measured on simulated scans 1.2-2.4 m apart (validation world 100 HDL-64, a VLP-16 drive
+    # of training world 3): right steps 0.77-0.92; GICP from the identity between scans 2 m
+    # and 17 m apart also converged, to wrong steps with 0.28 and 0.15. 0.6 lies between.
+    min_step_overlap: float = 0.6
 
     def ratio(self, verification: VerificationConfig) -> float:
         return verification.min_inlier_ratio if self.min_inlier_ratio is None else self.min_inlier_ratio
 
 
-def step_between(source: PreparedCloud, target: PreparedCloud, gicp: GicpConfig = GicpConfig()) -> np.ndarray | None:
+def step_between(source: PreparedCloud, target: PreparedCloud, config: RegistrationConfig = RegistrationConfig(),
+                 check: PriorCheck = PriorCheck()) -> np.ndarray | None:
     """target-from-source between two nearby scans of one drive (GICP from the identity), or
-    None when GICP does not converge."""
-    g = gicp_refine(source, target, np.eye(4), GicpConfig(gicp.voxel, gicp.num_neighbors, STEP_STAGES,
-                                                          gicp.max_iterations, gicp.num_threads))
-    return g.T if g.converged else None
+    None when it cannot be trusted: GICP did not converge, or less than ``check.min_step_overlap``
+    of the source's structure lies on the target after it (GICP from the identity also
+    "converges" between scans tens of metres apart, to a wrong step)."""
+    g = gicp_refine(source, target, np.eye(4), replace(config.gicp, max_correspondence_distances=STEP_STAGES))
+    if not g.converged:
+        return None
+    overlap = inlier_ratio(source, target, g.T, config.inlier_radius, True, config.gicp.num_threads)
+    return g.T if overlap >= check.min_step_overlap else None
 
 
 def refine_from_prior(source: PreparedCloud, target: PreparedCloud, T_prior: np.ndarray,
@@ -82,9 +92,9 @@ def refine_from_prior(source: PreparedCloud, target: PreparedCloud, T_prior: np.
 
 def verify_from_prior(result: RegistrationResult, verification: VerificationConfig,
                       check: PriorCheck = PriorCheck()) -> Verdict:
-    """Accept or reject a registration made from a prior (module docstring). In the verdict,
-    ``gicp_error_ok`` reports the pose's agreement with the prior and ``coarse_ok`` that GICP
-    converged."""
+    """Accept or reject a registration made from a prior (module docstring). The verdict's
+    fields are reused: ``gicp_error_ok`` reports the pose's agreement with the prior and
+    ``coarse_ok`` that GICP converged (so ``Verdict.reasons`` reads loosely here)."""
     D = invert(result.T_coarse) @ result.T
     near = bool(np.linalg.norm(D[:3, 3]) <= check.max_shift
                 and np.degrees(np.linalg.norm(so3_log(D[:3, :3]))) <= check.max_turn)
