@@ -50,9 +50,9 @@ class PriorCheck:
     max_turn: float = 5.0           # deg
     min_inlier_ratio: float | None = None   # None: the describer's VerificationConfig.min_inlier_ratio
     # Structure overlap a step between two scans of one drive must leave (step_between).
-    # Measured on simulated scans 1.2-2.4 m apart (validation world 100 HDL-64, a VLP-16 drive
-    # of training world 3): right steps 0.77-0.92; GICP from the identity between scans 2 m
-    # and 17 m apart also converged, to wrong steps with 0.28 and 0.15. 0.6 lies between.
+    # Measured on simulated scans 0.7-2.4 m apart (validation world 100 HDL-64, a VLP-16 drive
+    # of training world 3): right steps 0.77-0.92; GICP from the identity between scans 0.55 m
+    # and 17 m apart also converged, to wrong 1.5 m steps with 0.28 and 0.15. 0.6 lies between.
     min_step_overlap: float = 0.6
 
     def ratio(self, verification: VerificationConfig) -> float:
