@@ -6,8 +6,11 @@ it even where the descriptors no longer match (revisits driven the opposite way,
 descriptor correspondences are fewest). This is what a LiDAR SLAM system does with a tracked
 loop; the descriptors found the place, geometry follows it.
 
-Without descriptor correspondences there is no coarse fit to check, so a registration from a
-prior is accepted only on geometry:
+The prediction composes the loop's pose with steps between nearby scans of one drive, each
+found by GICP from the identity (:func:`step_between`) and trusted only when it leaves
+``PriorCheck.min_step_overlap`` of the source's structure on the target. Without descriptor
+correspondences there is no coarse fit to check, so a registration from a prior is accepted
+only on geometry:
 
 * GICP converged, and its pose lies within ``max_shift`` / ``max_turn`` of the prior -- a
   correction larger than one step's odometry error means GICP slid to another alignment;
