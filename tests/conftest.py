@@ -734,7 +734,7 @@ def revisit_sequence(tmp_path_factory, town_world):
 @pytest.fixture(scope="session")
 def followed_revisit(tmp_path_factory, town_world):
     """A 13-frame VLP-16 sequence: frames 0-9 are poses 0, 30, 60, 62, 64, 66, 100, 130, 160,
-    190 of the 300-frame 10 Hz drive (frames 2-5 ~1.2 m apart at its 6 m/s, the rest 15-20 m),
+    190 of the 300-frame 10 Hz drive (frames 2-5 ~1.2 m apart at its 6 m/s, the rest 15-21 m),
     then frames 10-12 re-drive poses 61, 63 and 65 1 m aside and turned 10 deg, so queries
     10-12 revisit stored frames 2-5 one short step after another. Layout and namespace as
     ``revisit_sequence`` (planted {10: 2})."""

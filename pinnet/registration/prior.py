@@ -23,7 +23,7 @@ only on geometry:
   and the odometry step stand in for that evidence, and the loop radius still applies.
   (With the overlap threshold instead, 0.71 for PinNet: on validation world 100 this path
   registered the revisit the descriptors lost to within millimetres, structure ratios
-  0.61-0.70, and rejected every frame; docs/RESULTS.md.)
+  0.59-0.70, and rejected every frame; docs/RESULTS.md.)
 """
 
 from __future__ import annotations
