@@ -187,14 +187,17 @@ def section_real_trials(real, describer, cfg, trials: int) -> None:
 
 def section_compare(sim_pairs, describer, cfg, title: str, pinnet=None, only_pinnet=False) -> None:  # noqa: ANN001
     methods = {} if only_pinnet else {
-        "FPFH + mutual + clique + GICP (default)": (describer, cfg),
-        "FPFH + mutual + RANSAC + GICP": (describer, replace(cfg, robust=RobustConfig(method="ransac"))),
+        "FPFH + mutual + clique (+ upright) + GICP (default)": (describer, cfg),
+        "FPFH + mutual + clique + GICP (no upright step)": (describer, replace(cfg, upright=None)),
+        "FPFH + mutual + RANSAC + GICP": (describer, replace(cfg, robust=RobustConfig(method="ransac"),
+                                                               upright=None)),
         "FPFH + top-s + SVD + GICP (paper's plain pipeline)": (describer, RegistrationConfig.paper()),
     }
     if pinnet is not None:
-        methods["PinNet + mutual + clique + GICP (default)"] = (pinnet, cfg)
+        methods["PinNet + mutual + clique (+ upright) + GICP (default)"] = (pinnet, cfg)
+        methods["PinNet + mutual + clique + GICP (no upright step)"] = (pinnet, replace(cfg, upright=None))
         methods["PinNet + mutual + clique or RANSAC, better GICP kept"] = (
-            pinnet, replace(cfg, second_robust=RobustConfig(method="ransac")))
+            pinnet, replace(cfg, second_robust=RobustConfig(method="ransac"), upright=None))
         methods["PinNet + top-s + SVD + GICP (paper's plain pipeline)"] = (pinnet, RegistrationConfig.paper())
     gts = np.array([p.T_gt for p in sim_pairs])
     print(f"\n## 3. Simulated loop pairs: {title}\n")

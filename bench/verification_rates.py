@@ -58,7 +58,7 @@ DISTANCE_BINS = (0.0, 5.0, 10.0, 20.0, np.inf)   # m, loop pairs by sensor dista
 
 
 def collect(seeds: list[int], describer, sensor: str, radius: float, pairs: int, records: Path | None,
-            settings: str) -> dict[str, np.ndarray]:
+            settings: str, whole: bool = False) -> dict[str, np.ndarray]:
     """The records of every world, resumed from ``records`` when it holds some of them (made
     with the same ``settings``; another file is refused, not mixed in)."""
     parts: list[dict[str, np.ndarray]] = []
@@ -73,7 +73,7 @@ def collect(seeds: list[int], describer, sensor: str, radius: float, pairs: int,
     for s in dict.fromkeys(seeds):
         if s not in have:
             new = collect_world(s, describer, RegistrationConfig(), sensor=sensor, true_pairs=pairs,
-                                far_pairs=pairs, hard_pairs=pairs, loop_radius=radius)
+                                far_pairs=pairs, hard_pairs=pairs, loop_radius=radius, whole=whole)
             if new:
                 parts.append(stack_records(new))
                 if records is not None:   # after every world, atomically: an interrupted run resumes
@@ -128,6 +128,9 @@ def main() -> None:
     ap.add_argument("--pairs", type=int, default=10, help="loop, far and hard candidates per world (each)")
     ap.add_argument("--threads", type=int, default=2, help="describer threads")
     ap.add_argument("--records", type=Path, default=None, help="npz of raw records (written after every world; resumes)")
+    ap.add_argument("--whole-register", action="store_true", help="register through pinnet.registration.register "
+                    "(with the upright hypothesis, as register-pairs does) instead of the engine's one coarse pose "
+                    "+ GICP")
     ap.add_argument("--out", type=Path, default=None, help="JSON with the rates")
     args = ap.parse_args()
     seeds = parse_seeds(args.seeds)
@@ -140,14 +143,18 @@ def main() -> None:
     records = args.records
     if records is not None and records.suffix != ".npz":
         records = Path(f"{records}.npz")   # the name numpy writes anyway
-    settings = json.dumps(dict(describer=args.describer, weights=args.weights, sensor=args.sensor,
-                               radius=args.radius, pairs=args.pairs), sort_keys=True)
+    settings = dict(describer=args.describer, weights=args.weights, sensor=args.sensor, radius=args.radius,
+                    pairs=args.pairs)
+    if args.whole_register:     # only then, so that record files made before the switch still resume
+        settings["whole"] = True
+    settings = json.dumps(settings, sort_keys=True)
     t0 = time.perf_counter()
-    R = collect(seeds, describer, args.sensor, args.radius, args.pairs, records, settings)
+    R = collect(seeds, describer, args.sensor, args.radius, args.pairs, records, settings, args.whole_register)
     chi = chi2_gate(R, DEFAULT_CALIBRATION)   # a per-record loop: once for both rows
     r = report(R, verification, chi)
     seconds = time.perf_counter() - t0
-    print(f"\n## Verification, {args.describer}, {args.sensor}, loops <= {args.radius:g} m, worlds {args.seeds} "
+    path = ", through register (upright hypothesis)" if args.whole_register else ""
+    print(f"\n## Verification, {args.describer}{path}, {args.sensor}, loops <= {args.radius:g} m, worlds {args.seeds} "
           f"({seconds:.0f} s)\n\nthresholds {verification}\n")
     rows = [("shipped", r)]
     if verification.overlap_inlier_ratio is not None:   # what the overlap rule adds, from the same records

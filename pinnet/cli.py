@@ -277,6 +277,10 @@ def detect_loops(
                                      help="With --track-loops: register those frames by GICP from the pose the "
                                           "previous loop and one odometry step predict first, through the "
                                           "descriptors only when none verifies."),
+    wire_codec: str | None = typer.Option(None, "--wire-codec",
+                                          help="Pass every description through this wire codec file (pinnet "
+                                               "fit-codec; 'default': PINNET_CODEC or the packaged one) first: "
+                                               "loops from what a map server holds of compact keyframes."),
     threads: int = typer.Option(2, "--threads", min=1, help="Threads for the describer."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
@@ -291,7 +295,7 @@ def detect_loops(
 
     try:
         cfg = DetectLoopsConfig(describer=describer, weights=None if weights is None else str(weights),
-                                threads=threads,
+                                threads=threads, wire_codec=wire_codec,
                                 engine=EngineConfig(exclude=exclude, k_shortlist=shortlist, register=not no_register,
                                                     register_top=register_top, loop_radius=loop_radius,
                                                     track_loops=track_loops, track_prior=track_prior))

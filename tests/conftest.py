@@ -27,6 +27,33 @@ def small_gicp_pair_dir() -> Path:
     return TEST_DATA / "small_gicp_pair"
 
 
+def random_yaw_offset(rng, max_shift: float = 5.0):
+    """A random yaw in [0, 360) deg and a horizontal-ish shift of up to max_shift metres (4 x 4)."""
+    import numpy as np
+
+    from pinnet.registration import se3_exp
+
+    direction = rng.normal(size=3) * [1.0, 1.0, 0.1]
+    t = direction / np.linalg.norm(direction) * rng.uniform(0.0, max_shift)
+    return se3_exp(np.r_[0.0, 0.0, rng.uniform(0.0, 2.0 * np.pi), t])
+
+
+@pytest.fixture(scope="session")
+def fpfh_real_pair(small_gicp_pair_dir):
+    """(source scan, target FPFH description, target prepared cloud, reference target-from-
+    source, the describer) of the real pair."""
+    import numpy as np
+
+    from pinnet.datasets import load_scan
+    from pinnet.describers import FPFHDescriber
+    from pinnet.registration import prepare_cloud
+
+    d = small_gicp_pair_dir
+    src, tgt = load_scan(d / "source.ply"), load_scan(d / "target.ply")
+    describer = FPFHDescriber()
+    return src, describer.describe(tgt), prepare_cloud(tgt), np.loadtxt(d / "T_target_source.txt"), describer
+
+
 @pytest.fixture(scope="session")
 def town_world():
     from pinnet.simulator import World

@@ -353,3 +353,35 @@ def test_following_predicts_each_window_frames_pose_from_the_loop_and_odometry(f
         assert re[0] < 0.5 and te[0] < 0.1, (cand.frame_index, re, te)        # the prior itself
         re, te = registration_errors(reg.T, truth)
         assert re[0] < 0.5 and te[0] < 0.05 and reg.verdict.accepted and reg.followed, (cand.frame_index, re, te)
+
+
+def test_with_a_wire_codec_the_engine_sees_what_a_map_server_decodes(town_scan, one_torch_thread):
+    from pinnet.batch.describers import make_describer
+    from pinnet.retrieval.codec_file import default_codec_path, load_codec
+
+    scan = town_scan(5)
+    plain = make_describer("pinnet", threads=1)
+    wired = make_describer("pinnet", threads=1, wire_codec="default")
+    codec, _ = load_codec(default_codec_path())
+    expected = codec.decode(codec.encode(plain.describe(scan)))
+    got = wired.describe(scan)
+    for name in ("keypoints", "descriptors", "scores"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(expected, name))
+    assert got.normals is None and len(got) <= codec.config.max_keypoints
+    assert wired.max_keypoints == min(plain.max_keypoints, codec.config.max_keypoints)
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--describer", "fpfh", "--wire-codec", "default"], "256-d"),
+    (["--wire-codec", "{tmp}/missing.npz"], "no wire codec at"),
+    (["--wire-codec", "{tmp}/bad.npz"], "not a readable keyframe codec"),
+    (["--describer", "scancontext", "--wire-codec", "default"], "scancontext has none"),
+])
+def test_an_unusable_wire_codec_fails_clearly_before_writing(revisit_sequence, tmp_path, args, says):
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    out = tmp_path / "loops.jsonl"
+    res = CliRunner().invoke(app, ["detect-loops", str(revisit_sequence.seq), "--out", str(out), "--quiet",
+                                   *[a.format(tmp=tmp_path) for a in args]])
+    assert res.exit_code == 2, res.output
+    assert says in " ".join(res.output.split()), res.output
+    assert not out.exists()

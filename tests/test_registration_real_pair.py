@@ -8,25 +8,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pinnet.datasets import load_scan
-from pinnet.describers import FPFHDescriber
+from conftest import random_yaw_offset as random_offset
 from pinnet.evaluation import registration_errors
-from pinnet.registration import prepare_cloud, register, se3_exp, verify
-
-
-def random_offset(rng: np.random.Generator, max_shift: float = 5.0) -> np.ndarray:
-    """A random yaw in [0, 360) deg and a horizontal-ish shift of up to max_shift metres."""
-    direction = rng.normal(size=3) * [1.0, 1.0, 0.1]
-    t = direction / np.linalg.norm(direction) * rng.uniform(0.0, max_shift)
-    return se3_exp(np.r_[0.0, 0.0, rng.uniform(0.0, 2.0 * np.pi), t])
+from pinnet.registration import prepare_cloud, register, verify
 
 
 @pytest.fixture(scope="module")
-def pair(small_gicp_pair_dir):
-    d = small_gicp_pair_dir
-    src, tgt = load_scan(d / "source.ply"), load_scan(d / "target.ply")
-    describer = FPFHDescriber()
-    return src, describer.describe(tgt), prepare_cloud(tgt), np.loadtxt(d / "T_target_source.txt"), describer
+def pair(fpfh_real_pair):
+    return fpfh_real_pair
 
 
 @pytest.mark.parametrize("trial", range(4))
@@ -54,7 +43,7 @@ def test_a_second_robust_step_keeps_whichever_refined_pose_overlaps_more(pair):
     desc, cloud = describer.describe(moved), prepare_cloud(moved)
     T_true = T_ref @ np.linalg.inv(A)
     # a first robust step that cannot work (a 0.1 mm consistency bound), the default as second
-    plain = RegistrationConfig(robust=RobustConfig(inlier_threshold=1e-4))
+    plain = RegistrationConfig(robust=RobustConfig(inlier_threshold=1e-4), upright=None)
     first = register(desc, tgt_desc, cloud, tgt_cloud, plain)
     assert registration_errors(first.T, T_true)[1][0] > 1.0
     both = register(desc, tgt_desc, cloud, tgt_cloud, replace(plain, second_robust=RobustConfig()))

@@ -1,6 +1,12 @@
 """Picking a describer by name for the batch tools: ``pinnet`` (the trained network) or
 ``fpfh`` (the handcrafted baseline), plus the per-describer numbers the engine needs
-(descriptor dimension, keypoint cap)."""
+(descriptor dimension, keypoint cap).
+
+With a wire codec (``pinnet detect-loops --wire-codec``), every description is encoded and
+decoded by the fleet's codec before the engine sees it, so the batch tools measure what a map
+server holds of a compact keyframe: the saliency cap, quantised keypoints and scores, PQ-decoded
+descriptors, no normals or covariances (the registration's GICP works on the scans' own clouds
+either way)."""
 
 from __future__ import annotations
 
@@ -9,8 +15,12 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from os import PathLike
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from pinnet.description import Describer
+from pinnet.description import Describer, Description
+
+if TYPE_CHECKING:
+    from pinnet.retrieval.compression import KeyframeCodec
 
 __all__ = ["LOCAL_DESCRIBERS", "DescriberUnavailable", "LocalDescriber", "make_describer"]
 
@@ -31,17 +41,47 @@ class LocalDescriber:
     dim: int                 # descriptor dimension
     max_keypoints: int       # saliency cap: the database's row width
     threads: int | None
+    wire: KeyframeCodec | None = None   # descriptions go through this codec (module docstring)
 
-    def describe(self, points):  # noqa: ANN001, ANN201 - Describer protocol
+    def describe(self, points) -> Description:  # noqa: ANN001 - Describer protocol
         if self.name == "fpfh" and self.threads is not None:
             with _open3d_threads(self.threads):
-                return self.describer.describe(points)
-        return self.describer.describe(points)   # PinNet scopes its torch threads itself
+                description = self.describer.describe(points)
+        else:
+            description = self.describer.describe(points)   # PinNet scopes its torch threads itself
+        return description if self.wire is None else self.wire.decode(self.wire.encode(description))
 
 
-def make_describer(name: str, weights: str | PathLike[str] | None = None, threads: int | None = None) -> LocalDescriber:
+def make_describer(name: str, weights: str | PathLike[str] | None = None, threads: int | None = None,
+                   wire_codec: str | PathLike[str] | None = None) -> LocalDescriber:
     """``name`` in :data:`LOCAL_DESCRIBERS`; ``weights`` a PinNet checkpoint (default: PinNet's
-    default location or ``PINNET_WEIGHTS``); ``threads`` torch / open3d threads (None: leave)."""
+    default location or ``PINNET_WEIGHTS``); ``threads`` torch / open3d threads (None: leave);
+    ``wire_codec`` a codec file (``pinnet fit-codec``) or ``"default"`` (``PINNET_CODEC`` or the
+    packaged one) that every description passes through (module docstring)."""
+    local = _make_describer(name, weights, threads)
+    if wire_codec is not None:
+        local.wire = _wire_codec(wire_codec, local)
+        local.max_keypoints = min(local.max_keypoints, local.wire.config.max_keypoints or local.max_keypoints)
+    return local
+
+
+def _wire_codec(path: str | PathLike[str], local: LocalDescriber) -> KeyframeCodec:
+    from pinnet.retrieval.codec_file import CodecFileError, default_codec_path, load_codec
+
+    where = default_codec_path() if str(path) == "default" else Path(path)
+    try:
+        codec, _ = load_codec(where)
+    except FileNotFoundError:
+        raise DescriberUnavailable(f"no wire codec at {where}: fit one with pinnet fit-codec") from None
+    except CodecFileError as exc:
+        raise DescriberUnavailable(str(exc)) from None
+    if codec.dim != local.dim:
+        raise DescriberUnavailable(f"the wire codec {where} is for {codec.dim}-d descriptors, "
+                                   f"{local.name} gives {local.dim}-d")
+    return codec
+
+
+def _make_describer(name: str, weights: str | PathLike[str] | None, threads: int | None) -> LocalDescriber:
     if name == "fpfh":
         from pinnet.describers import FPFHConfig, FPFHDescriber
 

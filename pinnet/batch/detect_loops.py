@@ -65,11 +65,15 @@ class DetectLoopsConfig:
     describer: str = "fpfh"          # one of DETECT_METHODS
     weights: str | None = None       # PinNet checkpoint (describer "pinnet")
     threads: int | None = None       # describer threads (None: library default)
+    # A wire codec file or "default": descriptions as a map server holds them (batch.describers)
+    wire_codec: str | None = None
     engine: EngineConfig = field(default_factory=EngineConfig)
 
     def __post_init__(self) -> None:
         if self.describer not in DETECT_METHODS:
             raise ValueError(f"unknown describer {self.describer!r}; choose one of {', '.join(DETECT_METHODS)}")
+        if self.describer == "scancontext" and self.wire_codec is not None:
+            raise ValueError("a wire codec compresses local descriptors; scancontext has none")
         if self.describer == "scancontext" and self.engine.loop_radius is not None:
             raise ValueError("a loop radius needs registered candidates; scancontext estimates a yaw, not a pose")
 
@@ -110,7 +114,7 @@ def detect_loops(sequence: str | PathLike[str], out: str | PathLike[str],
     t_start = time.perf_counter()
     if config.describer == "scancontext" and describer is None:
         return _scan_context(seq, Path(out), config, progress, t_start)
-    local = describer or make_describer(config.describer, config.weights, config.threads)
+    local = describer or make_describer(config.describer, config.weights, config.threads, config.wire_codec)
     return _local(seq, Path(out), local, config.engine, progress, t_start)
 
 

@@ -16,8 +16,9 @@ Database configuration without trained codebooks
 
 Registration
     The best candidate (``register_top`` of them in detect-loops) is registered with the engine's default :class:`RegistrationConfig`
-    (mutual matches, consistency clique, SVD, GICP) from the query's full description to the
-    stored (capped, fp16) description of the match, on dense clouds prepared from the scans
+    (mutual matches, consistency clique, SVD, GICP; not the upright hypothesis, see
+    ``EngineConfig.registration``) from the query's full description (or, with
+    ``--wire-codec``, the decoded one) to the stored (capped, fp16) description of the match, on dense clouds prepared from the scans
     (``GicpConfig().voxel``); then :func:`~pinnet.registration.verify`. The match's cloud is
     rebuilt from its scan on disk (a small LRU cache keeps recent ones): keeping a prepared
     cloud per frame would cost ~2 MB each.
@@ -93,7 +94,10 @@ class EngineConfig:
     # every pose within 7 mm / 0.03 deg (docs/RESULTS.md). False: descriptors only.
     track_prior: bool = True
     prior_check: PriorCheck = field(default_factory=PriorCheck)
-    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    # Without the upright hypothesis (registration/upright.py): with register_top 8 most
+    # candidates are other places whose clique stays small, so it would run for nearly all of
+    # them (~0.1-0.3 s each), and on validation pairs it changed no verification verdict.
+    registration: RegistrationConfig = field(default_factory=lambda: RegistrationConfig(upright=None))
     verification: VerificationConfig | None = None   # None: VerificationConfig.for_describer(describer)
     cloud_cache: int = 16           # prepared clouds kept (LRU) for repeated matches
     query_threads: int | None = 1   # torch / faiss threads inside a query (small kernels)

@@ -1,19 +1,23 @@
-"""``pinnet register-pairs``: register listed frame pairs of a sequence with the engine's
-registration and write one JSON line per pair (DESIGN.md "Contracts"):
+"""``pinnet register-pairs``: register listed frame pairs of a sequence with the default
+registration (:func:`pinnet.registration.register`, with the upright hypothesis that
+detect-loops' engine leaves off) and write one JSON line per pair (DESIGN.md "Contracts"):
 
     {"source": i, "target": j, "T": [16], "inlier_ratio": r, "gicp_error": chi2 | null,
      "accepted": bool, "time_ms": t}
 
 * ``T`` maps source points into the target frame (target-from-source): descriptor
-  correspondences (mutual matches) -> consistency clique -> SVD -> GICP on the dense clouds
+  correspondences (mutual matches) -> consistency clique -> SVD -> GICP on the dense clouds,
+  and for a pair the clique could not pin down the upright hypothesis too
   (:func:`pinnet.registration.register`, default :class:`RegistrationConfig`).
 * ``inlier_ratio``: fraction of the source's structure voxels with a target voxel within
   0.5 m after ``T``; ``gicp_error``: chi^2 of the GICP correction; ``accepted``:
   :func:`pinnet.registration.verify`.
-* ``gicp=False`` (``--no-gicp``): ``T`` is the SVD (+ clique) pose; the inlier ratio is
+* ``gicp=False`` (``--no-gicp``): ``T`` is the SVD (+ clique) pose (no upright hypothesis:
+  choosing between hypotheses needs GICP); the inlier ratio is
   measured at that pose, ``gicp_error`` is null, and ``accepted`` applies the inlier-ratio and
   correspondence checks only.
-* ``time_ms``: the registration of the pair (matching, robust SVD, GICP, checks), not the
+* ``time_ms``: the registration of the pair (matching, robust SVD, GICP -- twice when the
+  upright hypothesis runs --, checks), not the
   description of its scans nor the preparation of their clouds -- a frame is described and
   prepared once however many pairs use it (those costs are in the run summary).
 
@@ -37,7 +41,7 @@ from pinnet.registration import (
     coarse_align,
     inlier_ratio,
     prepare_cloud,
-    refine,
+    register,
     verify,
 )
 
@@ -112,12 +116,12 @@ def register_pairs(sequence: str | PathLike[str], pairs: str | PathLike[str], ou
             for k, (i, j) in enumerate(todo):
                 (src, src_cloud), (tgt, tgt_cloud) = frame(i), frame(j)
                 t0 = time.perf_counter()
-                coarse = coarse_align(src, tgt, reg_cfg)
                 if config.gicp:
-                    result = refine(coarse, src_cloud, tgt_cloud, reg_cfg)
+                    result = register(src, tgt, src_cloud, tgt_cloud, reg_cfg)
                     verdict = verify(result, verification)
                     T, ratio, chi2, ok = result.T, result.inlier_ratio, result.gicp_error, verdict.accepted
                 else:
+                    coarse = coarse_align(src, tgt, reg_cfg)
                     T = coarse.T
                     ratio = inlier_ratio(src_cloud, tgt_cloud, T, reg_cfg.inlier_radius, True,
                                          reg_cfg.gicp.num_threads)

@@ -7,6 +7,8 @@ Pipeline, one module per step:
 * ``kabsch``       -- SVD alignment of corresponding points (weighted, batched) and its covariance;
 * ``robust``       -- optional outlier-robust step before the SVD (RANSAC or a TEASER-style
                       consistency clique; ``"none"`` is the paper's plain SVD);
+* ``upright``      -- a gravity-aligned (yaw + translation) 2-point RANSAC over each keypoint's
+                      nearest descriptors, for pairs the robust step could not pin down;
 * ``gicp``         -- ``PreparedCloud`` (downsampled scan + covariances + k-d tree, built once)
                       and small-gicp refinement;
 * ``information``  -- calibrated uncertainty of the SVD and GICP poses;
@@ -43,12 +45,13 @@ from pinnet.registration.pipeline import (
 from pinnet.registration.results import RegistrationResult
 from pinnet.registration.robust import RobustConfig, RobustFit, RobustMethod, clique_fit, ransac, robust_fit
 from pinnet.registration.se3 import mahalanobis_sq, se3_exp, se3_log
+from pinnet.registration.upright import UprightConfig
 from pinnet.registration.verification import Verdict, VerificationConfig, threshold_checks, verify
 
 __all__ = [
     "CoarseAlignment", "DEFAULT_CALIBRATION", "DEFAULT_S", "GicpConfig", "GicpResult", "InformationCalibration",
     "MATCH_MODES", "MatchMode", "Matches", "PreparedCloud", "REAL_SENSOR_CALIBRATION", "RegistrationConfig",
-    "RegistrationResult", "RobustConfig", "RobustFit", "RobustMethod", "Verdict", "VerificationConfig",
+    "RegistrationResult", "RobustConfig", "RobustFit", "RobustMethod", "UprightConfig", "Verdict", "VerificationConfig",
     "clique_fit", "coarse_align", "coarse_from_matches", "descriptor_distances", "gicp_refine", "inlier_ratio",
     "inter_scan_distance", "kabsch", "kabsch_batch", "kabsch_covariance", "mahalanobis_sq", "match_descriptors",
     "prepare_cloud", "ransac", "refine", "register", "robust_fit", "se3_exp", "se3_log", "threshold_checks", "verify",

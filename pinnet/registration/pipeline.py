@@ -19,6 +19,7 @@ from .matching import DEFAULT_S, Matches, MatchMode, match_descriptors
 from .results import RegistrationResult
 from .robust import RobustConfig, RobustFit, robust_fit
 from .se3 import invert, se3_log, so3_log
+from .upright import UprightConfig, upright_coarse
 
 
 @dataclass(frozen=True)
@@ -33,14 +34,21 @@ class RegistrationConfig:
     # both coarse poses are refined and the result whose GICP pose leaves more of the source's
     # structure on the target (``inlier_ratio``) is kept. Ours, off by default: on sparse
     # 16-beam pairs the clique and RANSAC fail on different pairs (docs/BENCHMARKS.md). Only
-    # ``register`` honours it (detect-loops' engine, the benches); register-pairs, the map
+    # ``register`` honours it (register-pairs, detect-loops' engine, the benches); the map
     # server, tuning and localisation refine the one coarse pose they build themselves.
     second_robust: RobustConfig | None = None
+    # A gravity-aligned (yaw + translation) hypothesis from each source keypoint's nearest
+    # descriptors, tried when the result so far kept fewer than ``upright.below`` consistent
+    # correspondences; the better GICP result is kept (``upright.py``: ours, on by default;
+    # validation VLP-16 pairs <= 20 m apart 111 -> 114 of 120). Only ``register`` honours it,
+    # as ``second_robust``; detect-loops' engine turns it off (batch/engine.py). None: off
+    # (and in the paper's pipeline).
+    upright: UprightConfig | None = field(default_factory=UprightConfig)
 
     @classmethod
     def paper(cls) -> "RegistrationConfig":
         """The paper's plain pipeline: top-s pairs, SVD on all of them, GICP."""
-        return cls(match_mode="topk", robust=RobustConfig(method="none"))
+        return cls(match_mode="topk", robust=RobustConfig(method="none"), upright=None)
 
 
 @dataclass(frozen=True)
@@ -96,11 +104,19 @@ def register(source: Description, target: Description, source_cloud: PreparedClo
     """Register a candidate pair: ``T`` maps source points into the target frame."""
     coarse = coarse_align(source, target, config)
     result = refine(coarse, source_cloud, target_cloud, config)
-    if config.second_robust is None:
-        return result
-    other = refine(coarse_from_matches(source, target, coarse.matches, replace(config, robust=config.second_robust)),
-                   source_cloud, target_cloud, config)
-    return _better(result, other, config.inlier_radius)
+    if config.second_robust is not None:
+        other = refine(coarse_from_matches(source, target, coarse.matches,
+                                           replace(config, robust=config.second_robust)),
+                       source_cloud, target_cloud, config)
+        result = _better(result, other, config.inlier_radius)
+    up = config.upright
+    if up is not None and result.num_correspondence_inliers < up.below:
+        hypothesis = upright_coarse(source, target, coarse.matches, up, config.calibration)
+        if hypothesis is not None:
+            T, fit, cov = hypothesis
+            other = refine(CoarseAlignment(T, coarse.matches, fit, cov), source_cloud, target_cloud, config)
+            result = _better(result, other, config.inlier_radius)
+    return result
 
 
 def _better(first: RegistrationResult, second: RegistrationResult, radius: float) -> RegistrationResult:

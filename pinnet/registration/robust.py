@@ -62,7 +62,9 @@ class RobustFit:
         return int(self.inliers.sum())
 
 
-def _refit(P: np.ndarray, Q: np.ndarray, T: np.ndarray, cfg: RobustConfig) -> RobustFit:
+def refit_inliers(P: np.ndarray, Q: np.ndarray, T: np.ndarray, cfg: RobustConfig) -> RobustFit:
+    """The correspondences within the inlier threshold of T, refitted by Kabsch up to
+    ``cfg.refits`` times (until the inlier set stops changing)."""
     inl = np.linalg.norm(P @ T[:3, :3].T + T[:3, 3] - Q, axis=1) < cfg.inlier_threshold
     for _ in range(cfg.refits):
         if inl.sum() < 3:
@@ -107,7 +109,7 @@ def ransac(P: np.ndarray, Q: np.ndarray, cfg: RobustConfig = RobustConfig()) -> 
             best_cost, best_T = float(cost[j]), T[j]
     if not np.isfinite(best_cost):
         return RobustFit(np.eye(4), np.zeros(k, bool), False)
-    return _refit(P, Q, best_T, cfg)
+    return refit_inliers(P, Q, best_T, cfg)
 
 
 def compatibility(P: np.ndarray, Q: np.ndarray, tolerance: float) -> np.ndarray:
@@ -148,7 +150,7 @@ def clique_fit(P: np.ndarray, Q: np.ndarray, cfg: RobustConfig = RobustConfig())
     members = greedy_clique(compatibility(P, Q, 2.0 * cfg.inlier_threshold))
     if len(members) < 3:
         return RobustFit(np.eye(4), np.zeros(k, bool), False)
-    return _refit(P, Q, kabsch(P[members], Q[members]), cfg)
+    return refit_inliers(P, Q, kabsch(P[members], Q[members]), cfg)
 
 
 def robust_fit(P: np.ndarray, Q: np.ndarray, cfg: RobustConfig = RobustConfig()) -> RobustFit:

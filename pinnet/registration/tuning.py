@@ -29,7 +29,7 @@ from pinnet.training.splits import parse_seeds
 
 from .gicp import MIN_STRUCTURE_POINTS, prepare_cloud
 from .information import InformationCalibration
-from .pipeline import RegistrationConfig, coarse_align, refine
+from .pipeline import RegistrationConfig, coarse_align, refine, register
 from .se3 import invert, se3_log
 from .simulated import simulated_pairs
 from .verification import VerificationConfig, threshold_checks
@@ -45,9 +45,12 @@ def _raw_config(config: RegistrationConfig) -> RegistrationConfig:
 
 def collect_world(seed: int, describer, config: RegistrationConfig, *, sensor: str = "hdl64",
                   true_pairs: int = 15, far_pairs: int = 10, hard_pairs: int = 10,
-                  min_points: int = 1000, loop_radius: float = 5.0) -> list[dict]:
+                  min_points: int = 1000, loop_radius: float = 5.0, whole: bool = False) -> list[dict]:
     """Register the candidates of one world; one record (a dict of raw numbers) per candidate.
-    Loop pairs are scans within ``loop_radius`` m (what the thresholds were chosen on: 5 m)."""
+    Loop pairs are scans within ``loop_radius`` m (what the thresholds were chosen on: 5 m).
+    ``whole``: through :func:`~pinnet.registration.register` (``config``'s upright hypothesis and
+    second robust step honoured, as in register-pairs; ``t_coarse`` is then the whole time)
+    instead of one coarse pose refined (the engine's and the map server's path)."""
     from .matching import inter_scan_distance
 
     style = STYLES[seed % len(STYLES)]
@@ -80,9 +83,13 @@ def collect_world(seed: int, describer, config: RegistrationConfig, *, sensor: s
     out = []
     for a, b, kind, dist in jobs:
         t0 = time.perf_counter()
-        c = coarse_align(desc[a], desc[b], raw)
-        t1 = time.perf_counter()
-        r = refine(c, prep[a], prep[b], raw)
+        if whole:
+            r = register(desc[a], desc[b], prep[a], prep[b], raw)
+            t1 = time.perf_counter()
+        else:
+            c = coarse_align(desc[a], desc[b], raw)
+            t1 = time.perf_counter()
+            r = refine(c, prep[a], prep[b], raw)
         t2 = time.perf_counter()
         T_gt = invert(scans[b][1]) @ scans[a][1]
         moved = prep[a].points @ r.T[:3, :3].T + r.T[:3, 3]
