@@ -312,6 +312,10 @@ def register_pairs(
     pairs: Path = typer.Option(..., "--pairs", help="Text file, one pair 'i j' (source, target frame) a line."),
     out: Path = typer.Option(..., "--out", help="JSON Lines output, one line per pair."),
     no_gicp: bool = typer.Option(False, "--no-gicp", help="Stop at the SVD pose (no GICP refinement)."),
+    no_upright: bool = typer.Option(False, "--no-upright",
+                                    help="Without the upright (yaw + translation) hypothesis for pairs the "
+                                         "consistency clique cannot pin down: one coarse pose, as before "
+                                         "2026-12-24 and in detect-loops."),
     describer: str = typer.Option("pinnet", "--describer", help=_DESCRIBER_HELP),
     weights: Path | None = typer.Option(None, "--weights", help=_WEIGHTS_HELP),
     threads: int = typer.Option(2, "--threads", min=1, help="Threads for the describer."),
@@ -322,11 +326,13 @@ def register_pairs(
     _single_threaded_blas()
     from pinnet.batch.describers import DescriberUnavailable
     from pinnet.batch.register_pairs import RegisterPairsConfig, register_pairs as run
+    from pinnet.registration import RegistrationConfig
     from pinnet.datasets import DatasetError
 
     try:
         cfg = RegisterPairsConfig(describer=describer, weights=None if weights is None else str(weights),
-                                  threads=threads, gicp=not no_gicp)
+                                  threads=threads, gicp=not no_gicp,
+                                  registration=RegistrationConfig(upright=None) if no_upright else RegistrationConfig())
         summary = run(seq, pairs, out, cfg, progress=not quiet)
     except (DescriberUnavailable, DatasetError, ValueError) as exc:
         raise _batch_failure(exc) from None

@@ -59,8 +59,8 @@ def test_malformed_pair_list_fails_before_any_work(revisit_sequence, tmp_path):
 
 
 @pytest.mark.timeout(120)
-def test_with_gicp_pairs_go_through_the_whole_registration_with_its_upright_hypothesis(revisit_sequence, pair_file,
-                                                                                      tmp_path, monkeypatch):
+def test_with_gicp_pairs_go_through_register_and_its_upright_step_unless_no_upright(revisit_sequence, pair_file,
+                                                                                    tmp_path, monkeypatch):
     from pinnet.batch import register_pairs as module
     from pinnet.registration import register
 
@@ -73,6 +73,9 @@ def test_with_gicp_pairs_go_through_the_whole_registration_with_its_upright_hypo
     monkeypatch.setattr(module, "register", recorded)
     assert _run(revisit_sequence.seq, pair_file, tmp_path / "reg.jsonl").exit_code == 0
     assert len(seen) == 2 and all(u is not None for u in seen)
+    seen.clear()
+    assert _run(revisit_sequence.seq, pair_file, tmp_path / "plain.jsonl", "--no-upright").exit_code == 0
+    assert seen == [None, None]
     seen.clear()
     assert _run(revisit_sequence.seq, pair_file, tmp_path / "coarse.jsonl", "--no-gicp").exit_code == 0
     assert seen == []       # --no-gicp stops at the clique's SVD pose
