@@ -31,11 +31,13 @@ How (:func:`upright_coarse`):
 and ``second_robust``'s) kept fewer consistent correspondences than ``UprightConfig.below``
 (10: the count PinNet's verification asks, so a PinNet pair that verifies on its count is
 never re-registered; FPFH's verification asks 8, so FPFH pairs with 8-9 are re-registered
-too), then keeps the better of the two GICP results (``pipeline._better``). Measured on validation worlds only
-(VLP-16, sensors <= 20 m apart, source turned by a random yaw; docs/BENCHMARKS.md, "The
-upright hypothesis"): 111 of 120 pairs registered by the default, 114 with this step, no
-verdict changed, no wrong candidate accepted; then, once, held-out worlds 240-244: 37 -> 38 of
-40, and 64-beam pairs unchanged (it rarely runs there).
+too), then keeps the better of the two GICP results (``pipeline._better``).
+
+Measured on validation worlds first (VLP-16, sensors <= 20 m apart, source turned by a random
+yaw; docs/BENCHMARKS.md, "The upright hypothesis"): 111 of 120 pairs registered by the
+default, 114 with this step, no verdict changed, no wrong candidate accepted; then on held-out
+worlds 240-244 (the first and the final version, the same counts): 37 -> 38 of 40, and 64-beam
+pairs unchanged.
 
 It assumes both scans are roughly level (a mount tilted by tens of degrees breaks the yaw-only
 hypothesis; the default hypothesis is still there and the better one is kept).
