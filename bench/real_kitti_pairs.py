@@ -99,7 +99,8 @@ def main() -> None:
         verification = VerificationConfig.for_describer(name)
         rng = np.random.default_rng(args.seed)
         targets = {j: (local.describe(scans[j]), prepare_cloud(scans[j], cfg.gicp.voxel)) for j in range(len(scans))}
-        plain = coarse = fine = accepted = 0
+        within = {"plain": 0, "coarse": 0, "fine": 0}     # trials within each pose's bound
+        accepted = 0
         errs, dists = [], []
         bar = progress_bar(len(pairs) * args.trials, name, "trial")
         for i, j in pairs:
@@ -113,24 +114,22 @@ def main() -> None:
                 m = match_descriptors(desc.descriptors, tgt.descriptors, 256, "topk")
                 T_plain = kabsch(desc.keypoints[m.source_idx].astype(np.float64),
                                  tgt.keypoints[m.target_idx].astype(np.float64))
+                # the clique's own pose: register's T_coarse may be the upright hypothesis's
+                T_clique = coarse_align(desc, tgt, cfg).T
                 r = register(desc, tgt, cloud, tgt_cloud, cfg)
-                for T, bound, count in ((T_plain, (0.5, 3.0), "plain"),
-                                        (coarse_align(desc, tgt, cfg).T, (0.5, 3.0), "coarse"),
-                                        (r.T, (0.10, 1.0), "fine")):
+                for key, T, (max_te, max_re) in (("plain", T_plain, (0.5, 3.0)), ("coarse", T_clique, (0.5, 3.0)),
+                                                 ("fine", r.T, (0.10, 1.0))):
                     re, te = registration_errors(T, T_true)
-                    ok = bool(te[0] <= bound[0] and re[0] <= bound[1])
-                    plain += ok and count == "plain"
-                    coarse += ok and count == "coarse"
-                    fine += ok and count == "fine"
-                    if count == "fine":
-                        errs.append((te[0], re[0]))
+                    within[key] += bool(te[0] <= max_te and re[0] <= max_re)
+                errs.append(registration_errors(r.T, T_true))
                 accepted += verify(r, verification).accepted
                 dists.append(np.linalg.norm(T_ji[:3, 3]))
                 bar.update()
         bar.close()
         n = len(pairs) * args.trials
-        te_med, re_med = np.median(np.array(errs), axis=0)
-        print(f"| {name} | {plain} / {n} | {coarse} / {n} | {fine} / {n} | {accepted} / {n} | "
+        re_med, te_med = np.median(np.array(errs)[:, :, 0], axis=0)
+        counts = " | ".join(f"{within[k]} / {n}" for k in ("plain", "coarse", "fine"))
+        print(f"| {name} | {counts} | {accepted} / {n} | "
               f"{te_med:.3f} m / {re_med:.3f} deg | {np.median(dists):.1f} m |", flush=True)
     print(f"\n(total {time.perf_counter() - t0:.0f} s)")
 

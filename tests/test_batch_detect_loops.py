@@ -356,18 +356,25 @@ def test_following_predicts_each_window_frames_pose_from_the_loop_and_odometry(f
 
 
 def test_with_a_wire_codec_the_engine_sees_what_a_map_server_decodes(town_scan, one_torch_thread):
+    # the real path: an agent's compact keyframe, decoded by the map server's codecs
+    from agents.describer import compact_keyframe
+    from mapserver.wire_codecs import WireCodecs
     from pinnet.batch.describers import make_describer
-    from pinnet.retrieval.codec_file import default_codec_path, load_codec
+    from pinnet.retrieval.codec_file import codec_id, default_codec_path, load_codec
 
     scan = town_scan(5)
     plain = make_describer("pinnet", threads=1)
     wired = make_describer("pinnet", threads=1, wire_codec="default")
     codec, _ = load_codec(default_codec_path())
-    expected = codec.decode(codec.encode(plain.describe(scan)))
+    keyframe = compact_keyframe(codec.encode(plain.describe(scan)), codec_id(codec), robot="r0", seq=0, stamp=0.0,
+                                frame_index=5, odom_pose=np.eye(4), odom_cov=np.eye(6))
+    server = WireCodecs().description(keyframe, codec.dim)
     got = wired.describe(scan)
-    for name in ("keypoints", "descriptors", "scores"):
-        np.testing.assert_array_equal(getattr(got, name), getattr(expected, name))
-    assert got.normals is None and len(got) <= codec.config.max_keypoints
+    np.testing.assert_allclose(got.keypoints, server.keypoints, atol=1e-6)
+    np.testing.assert_allclose(got.scores, server.scores, atol=1e-6)
+    # the server holds the codes' reconstructions in fp16
+    np.testing.assert_allclose(got.descriptors, server.descriptors.astype(np.float32), atol=2e-3)
+    assert got.normals is None and len(got) == len(server) <= codec.config.max_keypoints
     assert wired.max_keypoints == min(plain.max_keypoints, codec.config.max_keypoints)
 
 
