@@ -70,9 +70,11 @@ from pinnet.registration import (  # noqa: E402
     refine,
     register,
     robust_fit,
+    register_cascade,
     se3_exp,
     verify,
 )
+from pinnet.registration.cascade import correlative_stage, descriptor_stage  # noqa: E402
 from pinnet.registration.simulated import ScanPair, simulated_pairs  # noqa: E402
 from pinnet.registration.tuning import STYLES, collect_world, rates, stack_records  # noqa: E402
 
@@ -230,6 +232,8 @@ def section_compare(sim_pairs, describer, cfg, title: str, pinnet=None, only_pin
             total.append(t2 - t0)
             reg.append(t2 - t1)
         row(name, Ts, coarse, total, reg)
+    if pinnet is not None:
+        cascade_row(sim_pairs, pinnet, describer, cfg, row)
     if only_pinnet:
         return
     Ts, total, coarse = [], [], []
@@ -240,6 +244,24 @@ def section_compare(sim_pairs, describer, cfg, title: str, pinnet=None, only_pin
         Ts.append(r.T)
         coarse.append(r.T_ransac)
     row("open3d FPFH + RANSAC + ICP (peer baseline)", Ts, coarse, total, [])
+
+
+def cascade_row(sim_pairs, pinnet, fpfh, cfg, row) -> None:  # noqa: ANN001
+    """register-pairs' default (``register_cascade``): PinNet, then FPFH, then the correlative
+    search, each only for the pairs the stages before could not verify. A pair is described by
+    FPFH only when it reaches that stage, and the row's time counts that description too."""
+    Ts, coarse, total = [], [], []
+    for p in progress(sim_pairs, desc="cascade", unit="pair"):
+        t0 = time.perf_counter()
+        ca, cb = prepare_cloud(p.source, cfg.gicp.voxel), prepare_cloud(p.target, cfg.gicp.voxel)
+        stages = [descriptor_stage(name, lambda d=d: (d.describe(p.source), d.describe(p.target)), ca, cb, cfg)
+                  for name, d in (("pinnet", pinnet), ("fpfh", fpfh))]
+        c = register_cascade([*stages, correlative_stage(ca, cb, cfg)], cfg.inlier_radius)
+        total.append(time.perf_counter() - t0)
+        Ts.append(c.result.T)
+        coarse.append(c.result.T_coarse)
+    row("PinNet, then FPFH, then correlative search, for the pairs verification rejects (register-pairs' default)",
+        Ts, coarse, total, [])
 
 
 def section_verification(seeds: list[int], describer, cfg, pairs_per_world: int) -> None:

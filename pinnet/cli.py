@@ -306,7 +306,7 @@ def detect_loops(
 
 
 @app.command("register-pairs", epilog="Example: pinnet register-pairs sim7/robot0 --pairs pairs.txt --out reg.jsonl "
-                                      "--describer fpfh   (pairs.txt: lines 'i j')")
+                                      "--describer fpfh --fallback none   (pairs.txt: lines 'i j')")
 def register_pairs(
     seq: Path = typer.Argument(..., help="Sequence folder; its pose file is never read."),
     pairs: Path = typer.Option(..., "--pairs", help="Text file, one pair 'i j' (source, target frame) a line."),
@@ -317,12 +317,19 @@ def register_pairs(
                                          "consistency clique cannot pin down: one coarse pose, as before "
                                          "2026-12-24 and in detect-loops."),
     describer: str = typer.Option("pinnet", "--describer", help=_DESCRIBER_HELP),
+    fallback: str = typer.Option("fpfh,correlative", "--fallback",
+                                 help="Later stages, in order, for the pairs whose registration verification "
+                                      "rejects: describers (pinnet, fpfh) and 'correlative' (a search over yaw "
+                                      "and translation needing no correspondences), comma-separated, or 'none'. "
+                                      "The first pose its own checks accept is kept. The --describer is left out "
+                                      "of the list; not with --no-gicp (the checks come after GICP)."),
     weights: Path | None = typer.Option(None, "--weights", help=_WEIGHTS_HELP),
     threads: int = typer.Option(2, "--threads", min=1, help="Threads for the describer."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Register frame pairs of the sequence folder SEQ (its pose file is never read): {"source",
-    "target", "T" (target-from-source), "inlier_ratio", "gicp_error", "accepted", "time_ms"} per pair."""
+    "target", "T" (target-from-source), "inlier_ratio", "gicp_error", "accepted", "describer" (whose
+    correspondences gave T), "time_ms"} per pair."""
     _single_threaded_blas()
     from pinnet.batch.describers import DescriberUnavailable
     from pinnet.batch.register_pairs import RegisterPairsConfig, register_pairs as run
@@ -332,11 +339,17 @@ def register_pairs(
     try:
         cfg = RegisterPairsConfig(describer=describer, weights=None if weights is None else str(weights),
                                   threads=threads, gicp=not no_gicp,
-                                  registration=RegistrationConfig(upright=None) if no_upright else RegistrationConfig())
+                                  registration=RegistrationConfig(upright=None) if no_upright else RegistrationConfig(),
+                                  fallbacks=() if no_gicp else _fallback_stages(fallback, describer))
         summary = run(seq, pairs, out, cfg, progress=not quiet)
     except (DescriberUnavailable, DatasetError, ValueError) as exc:
         raise _batch_failure(exc) from None
     print(summary.line())
+
+
+def _fallback_stages(text: str, describer: str) -> tuple[str, ...]:
+    names = [x.strip() for x in text.split(",") if x.strip()]
+    return () if names == ["none"] else tuple(x for x in names if x != describer)
 
 
 @app.command(epilog="Examples: pinnet evaluate --loops loops.jsonl --gt sim7/robot0 --plot pr.png --json pr.json; "

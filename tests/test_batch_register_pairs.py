@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 from pinnet.cli import app
 from pinnet.evaluation import read_pair_results, registration_errors
 
-FIELDS = {"source", "target", "T", "inlier_ratio", "gicp_error", "accepted", "time_ms"}
+FIELDS = {"source", "target", "T", "inlier_ratio", "gicp_error", "accepted", "describer", "time_ms"}
 
 
 def _run(seq, pairs, out, *extra):
@@ -61,7 +61,7 @@ def test_malformed_pair_list_fails_before_any_work(revisit_sequence, tmp_path):
 @pytest.mark.timeout(120)
 def test_with_gicp_pairs_go_through_register_and_its_upright_step_unless_no_upright(revisit_sequence, pair_file,
                                                                                     tmp_path, monkeypatch):
-    from pinnet.batch import register_pairs as module
+    from pinnet.registration import cascade as module
     from pinnet.registration import register
 
     seen = []
@@ -79,3 +79,55 @@ def test_with_gicp_pairs_go_through_register_and_its_upright_step_unless_no_upri
     seen.clear()
     assert _run(revisit_sequence.seq, pair_file, tmp_path / "coarse.jsonl", "--no-gicp").exit_code == 0
     assert seen == []       # --no-gicp stops at the clique's SVD pose
+
+
+def _pairs_config(**kw):
+    from pinnet.batch.register_pairs import RegisterPairsConfig
+
+    return RegisterPairsConfig(describer="fpfh", threads=1, **kw)
+
+
+@pytest.mark.timeout(180)
+def test_a_pair_the_first_describer_rejects_is_registered_by_the_fallback_describer(revisit_sequence, tmp_path):
+    from pinnet.batch.register_pairs import register_pairs
+    from pinnet.registration import VerificationConfig
+
+    out = tmp_path / "reg.jsonl"
+    revisits = tmp_path / "revisits.txt"        # the planted revisits: 1 m aside, turned 10 deg
+    revisits.write_text("".join(f"{a} {b}\n" for a, b in revisit_sequence.planted.items()))
+    # FPFH's registrations all rejected (no inlier ratio reaches 1.01): every pair goes on to PinNet
+    summary = register_pairs(revisit_sequence.seq, revisits, out,
+                             _pairs_config(fallbacks=("pinnet",), verification=VerificationConfig(min_inlier_ratio=1.01)),
+                             progress=False)
+    lines = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [d["describer"] for d in lines] == ["pinnet", "pinnet"] and all(d["accepted"] for d in lines)
+    assert summary.timings_ms["describe pinnet"]["count"] == 4          # each frame once, when a pair needed it
+    P = revisit_sequence.poses
+    for r in read_pair_results(out):
+        re, te = registration_errors(r.T, np.linalg.inv(P[r.target]) @ P[r.source])
+        assert re[0] < 0.5 and te[0] < 0.05, (r.source, r.target, re, te)
+
+
+@pytest.mark.timeout(120)
+def test_pairs_the_first_describer_verifies_never_describe_with_the_fallback(revisit_sequence, pair_file, tmp_path):
+    from pinnet.batch.register_pairs import register_pairs
+
+    out = tmp_path / "reg.jsonl"
+    summary = register_pairs(revisit_sequence.seq, pair_file, out, _pairs_config(fallbacks=("pinnet", "correlative")),
+                             progress=False)
+    lines = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [d["describer"] for d in lines] == ["fpfh", "fpfh"] and all(d["accepted"] for d in lines)
+    assert "describe pinnet" not in summary.timings_ms
+
+
+@pytest.mark.parametrize("kw, message", [(dict(fallbacks=("fpfh",)), "already a stage"),
+                                         (dict(fallbacks=("correlative", "correlative")), "already a stage"),
+                                         (dict(fallbacks=("pinnet",), gicp=False), "need GICP"),
+                                         (dict(fallbacks=("sift",)), "unknown describer")])
+def test_a_fallback_that_cannot_work_is_refused_before_any_work(revisit_sequence, pair_file, tmp_path, kw, message):
+    from pinnet.batch.register_pairs import register_pairs
+
+    out = tmp_path / "reg.jsonl"
+    with pytest.raises(ValueError, match=message):
+        register_pairs(revisit_sequence.seq, pair_file, out, _pairs_config(**kw), progress=False)
+    assert not out.exists()

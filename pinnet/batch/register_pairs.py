@@ -3,12 +3,22 @@ registration (:func:`pinnet.registration.register`, with the upright hypothesis 
 detect-loops' engine leaves off) and write one JSON line per pair (DESIGN.md "Contracts"):
 
     {"source": i, "target": j, "T": [16], "inlier_ratio": r, "gicp_error": chi2 | null,
-     "accepted": bool, "time_ms": t}
+     "accepted": bool, "describer": name, "time_ms": t}
 
 * ``T`` maps source points into the target frame (target-from-source): descriptor
   correspondences (mutual matches) -> consistency clique -> SVD -> GICP on the dense clouds,
   and for a pair the clique could not pin down the upright hypothesis too
   (:func:`pinnet.registration.register`, default :class:`RegistrationConfig`).
+* ``fallbacks`` (``--fallback``; the CLI's default behind PinNet: FPFH, then the correlative
+  search): a pair whose registration verification rejects is registered again by the next
+  stage on the same clouds -- a second describer's correspondences, or the correspondence-free
+  bird's-eye-view search (``pinnet.registration.correlative``) -- and the first pose its own
+  stage's thresholds accept is kept, otherwise the best of the rejected ones
+  (:func:`pinnet.registration.register_cascade`); ``describer`` names the stage that gave
+  ``T``. A frame is described by a later describer only when one of its pairs needs it. Why:
+  the learned and the handcrafted descriptors fail on different pairs, and on sparse pairs far
+  apart both can fail while the scans' layout from above still agrees (docs/BENCHMARKS.md,
+  "Registration cascade").
 * ``inlier_ratio``: fraction of the source's structure voxels with a target voxel within
   0.5 m after ``T``; ``gicp_error``: chi^2 of the GICP correction; ``accepted``:
   :func:`pinnet.registration.verify`.
@@ -17,7 +27,7 @@ detect-loops' engine leaves off) and write one JSON line per pair (DESIGN.md "Co
   measured at that pose, ``gicp_error`` is null, and ``accepted`` applies the inlier-ratio and
   correspondence checks only.
 * ``time_ms``: the registration of the pair (matching, robust SVD, GICP -- twice when the
-  upright hypothesis runs --, checks), not the
+  upright hypothesis runs, again for each later stage --, checks), not the
   description of its scans nor the preparation of their clouds -- a frame is described and
   prepared once however many pairs use it (those costs are in the run summary).
 
@@ -31,19 +41,23 @@ from dataclasses import asdict, dataclass, field
 from os import PathLike
 from typing import Any
 
+import numpy as np
+
 from pinnet.batch.describers import LocalDescriber, make_describer
 from pinnet.batch.jsonl import JsonLinesWriter, finite_or_none, transform_list
 from pinnet.batch.scans import open_scans, read_pairs
 from pinnet.batch.timing import StageTimer
+from pinnet.description import Description
 from pinnet.registration import (
+    PreparedCloud,
     RegistrationConfig,
     VerificationConfig,
     coarse_align,
     inlier_ratio,
     prepare_cloud,
-    register,
-    verify,
 )
+from pinnet.registration.cascade import correlative_stage, descriptor_stage, register_cascade
+from pinnet.registration.verification import CORRELATIVE
 
 __all__ = ["RegisterPairsConfig", "RegisterPairsSummary", "register_pairs"]
 
@@ -56,6 +70,10 @@ class RegisterPairsConfig:
     gicp: bool = True
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
     verification: VerificationConfig | None = None   # None: VerificationConfig.for_describer(describer)
+    # Later stages for the pairs whose registration verification rejects, in order: describer
+    # names or "correlative" (module docstring; ``pinnet.registration.cascade``). Empty: the
+    # first describer alone, as before 2026-12-24.
+    fallbacks: tuple[str, ...] = ()
 
 
 @dataclass
@@ -84,15 +102,16 @@ def register_pairs(sequence: str | PathLike[str], pairs: str | PathLike[str], ou
     seq = open_scans(sequence)
     todo = read_pairs(pairs, len(seq))                      # bad input fails before any work
     local = describer or make_describer(config.describer, config.weights, config.threads)
+    later = _fallback_describers(config, local)
     reg_cfg = config.registration
     timer = StageTimer()
     # Each frame once (pairs often share frames); freed after its last use.
     last_use: dict[int, int] = {}
     for k, (i, j) in enumerate(todo):
         last_use[i] = last_use[j] = k
-    frames: dict[int, tuple] = {}
+    frames: dict[int, _Frame] = {}
 
-    def frame(index: int) -> tuple:
+    def frame(index: int) -> _Frame:
         if index not in frames:
             with timer("load"):
                 scan = seq[index]
@@ -101,8 +120,20 @@ def register_pairs(sequence: str | PathLike[str], pairs: str | PathLike[str], ou
             with timer("prepare"):
                 g = reg_cfg.gicp
                 cloud = prepare_cloud(scan, g.voxel, g.num_neighbors, g.num_threads)
-            frames[index] = (desc, cloud)
+            frames[index] = _Frame(scan, desc, cloud)
         return frames[index]
+
+    described_ms = 0.0   # later describers' descriptions made during this pair
+
+    def described(f: _Frame, d: LocalDescriber) -> Description:
+        nonlocal described_ms
+        if d.name not in f.later:
+            t = time.perf_counter()
+            f.later[d.name] = d.describe(f.scan)
+            ms = (time.perf_counter() - t) * 1e3
+            timer.add(f"describe {d.name}", ms)
+            described_ms += ms
+        return f.later[d.name]
 
     verification = config.verification or VerificationConfig.for_describer(local.name)
     accepted = 0
@@ -114,28 +145,38 @@ def register_pairs(sequence: str | PathLike[str], pairs: str | PathLike[str], ou
     try:
         with JsonLinesWriter(out) as writer:
             for k, (i, j) in enumerate(todo):
-                (src, src_cloud), (tgt, tgt_cloud) = frame(i), frame(j)
+                src, tgt = frame(i), frame(j)
+                described_ms = 0.0
                 t0 = time.perf_counter()
+                used = local.name
                 if config.gicp:
-                    result = register(src, tgt, src_cloud, tgt_cloud, reg_cfg)
-                    verdict = verify(result, verification)
-                    T, ratio, chi2, ok = result.T, result.inlier_ratio, result.gicp_error, verdict.accepted
+                    stages = [descriptor_stage(local.name, lambda: (src.description, tgt.description),
+                                               src.cloud, tgt.cloud, reg_cfg, verification)]
+                    for name, d in later:
+                        if d is None:
+                            stages.append(correlative_stage(src.cloud, tgt.cloud, reg_cfg))
+                        else:
+                            stages.append(descriptor_stage(name, lambda d=d: (described(src, d), described(tgt, d)),
+                                                           src.cloud, tgt.cloud, reg_cfg))
+                    c = register_cascade(stages, reg_cfg.inlier_radius)
+                    T, ratio, chi2, ok = c.result.T, c.result.inlier_ratio, c.result.gicp_error, c.verdict.accepted
+                    used = c.describer
                 else:
-                    coarse = coarse_align(src, tgt, reg_cfg)
+                    coarse = coarse_align(src.description, tgt.description, reg_cfg)
                     T = coarse.T
-                    ratio = inlier_ratio(src_cloud, tgt_cloud, T, reg_cfg.inlier_radius, True,
+                    ratio = inlier_ratio(src.cloud, tgt.cloud, T, reg_cfg.inlier_radius, True,
                                          reg_cfg.gicp.num_threads)
                     v = verification
                     chi2 = None
                     # the count always applies: the overlap rule is about ratios after GICP
                     ok = bool(ratio >= v.min_inlier_ratio and coarse.fit.ok
                               and coarse.fit.num_inliers >= v.min_correspondence_inliers)
-                ms = (time.perf_counter() - t0) * 1e3
+                ms = (time.perf_counter() - t0) * 1e3 - described_ms
                 timer.add("register", ms)
                 accepted += int(ok)
                 writer.write({"source": i, "target": j, "T": transform_list(T),
                               "inlier_ratio": finite_or_none(ratio), "gicp_error": finite_or_none(chi2),
-                              "accepted": bool(ok), "time_ms": round(ms, 3)})
+                              "accepted": bool(ok), "describer": used, "time_ms": round(ms, 3)})
                 for f in {i, j}:
                     if last_use[f] == k:
                         frames.pop(f, None)
@@ -146,3 +187,29 @@ def register_pairs(sequence: str | PathLike[str], pairs: str | PathLike[str], ou
             bar.close()
     return RegisterPairsSummary(str(out), len(todo), accepted, timer.summary(),
                                 round(time.perf_counter() - t_start, 2))
+
+
+@dataclass
+class _Frame:
+    """What a frame's pairs need: its scan (for later describers), description and cloud."""
+
+    scan: np.ndarray
+    description: Description
+    cloud: PreparedCloud
+    later: dict[str, Description] = field(default_factory=dict)   # later describers', made when needed
+
+
+def _fallback_describers(config: RegisterPairsConfig, local: LocalDescriber) \
+        -> list[tuple[str, LocalDescriber | None]]:
+    """The later stages as (name, describer); None for the correspondence-free one."""
+    if config.fallbacks and not config.gicp:
+        raise ValueError("fallback stages need GICP: verification after GICP decides when they run "
+                         "(drop --no-gicp or the fallbacks)")
+    names = [local.name]
+    out: list[tuple[str, LocalDescriber | None]] = []
+    for name in config.fallbacks:
+        if name in names:
+            raise ValueError(f"fallback {name!r} is already a stage of the cascade ({' -> '.join(names)})")
+        names.append(name)
+        out.append((name, None if name == CORRELATIVE else make_describer(name, None, config.threads)))
+    return out

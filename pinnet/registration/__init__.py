@@ -14,6 +14,10 @@ Pipeline, one module per step:
 * ``information``  -- calibrated uncertainty of the SVD and GICP poses;
 * ``pipeline``     -- ``register``: all of the above -> ``RegistrationResult``;
 * ``verification`` -- accept/reject on inlier ratio and the GICP error (chi^2);
+* ``correlative``  -- a bird's-eye-view search over yaw and translation that needs no
+                      correspondences;
+* ``cascade``      -- ``register_cascade``: later stages (another describer, the correlative
+                      search) for the pairs verification rejects;
 * ``se3``          -- Exp/Log in small-gicp / gtsam ``Pose3`` coordinates;
 * ``simulated``    -- ground-truth scan pairs from the LiDAR simulator;
 * ``tuning``       -- how the calibration and thresholds were fitted (validation worlds).
@@ -42,6 +46,8 @@ from pinnet.registration.pipeline import (
     refine,
     register,
 )
+from pinnet.registration.cascade import CascadeResult, Stage, correlative_stage, descriptor_stage, register_cascade
+from pinnet.registration.correlative import CorrelativeConfig, correlative_register
 from pinnet.registration.results import RegistrationResult
 from pinnet.registration.robust import RobustConfig, RobustFit, RobustMethod, clique_fit, ransac, robust_fit
 from pinnet.registration.se3 import mahalanobis_sq, se3_exp, se3_log
@@ -49,10 +55,11 @@ from pinnet.registration.upright import UprightConfig
 from pinnet.registration.verification import Verdict, VerificationConfig, threshold_checks, verify
 
 __all__ = [
-    "CoarseAlignment", "DEFAULT_CALIBRATION", "DEFAULT_S", "GicpConfig", "GicpResult", "InformationCalibration",
-    "MATCH_MODES", "MatchMode", "Matches", "PreparedCloud", "REAL_SENSOR_CALIBRATION", "RegistrationConfig",
-    "RegistrationResult", "RobustConfig", "RobustFit", "RobustMethod", "UprightConfig", "Verdict", "VerificationConfig",
-    "clique_fit", "coarse_align", "coarse_from_matches", "descriptor_distances", "gicp_refine", "inlier_ratio",
-    "inter_scan_distance", "kabsch", "kabsch_batch", "kabsch_covariance", "mahalanobis_sq", "match_descriptors",
-    "prepare_cloud", "ransac", "refine", "register", "robust_fit", "se3_exp", "se3_log", "threshold_checks", "verify",
+    "CascadeResult", "CoarseAlignment", "CorrelativeConfig", "DEFAULT_CALIBRATION", "DEFAULT_S", "GicpConfig", "GicpResult",
+    "InformationCalibration", "MATCH_MODES", "MatchMode", "Matches", "PreparedCloud", "REAL_SENSOR_CALIBRATION",
+    "RegistrationConfig", "RegistrationResult", "RobustConfig", "RobustFit", "RobustMethod", "Stage",
+    "UprightConfig", "Verdict", "VerificationConfig", "clique_fit", "coarse_align", "coarse_from_matches",
+    "correlative_register", "correlative_stage", "descriptor_distances", "descriptor_stage", "gicp_refine", "inlier_ratio", "inter_scan_distance", "kabsch", "kabsch_batch",
+    "kabsch_covariance", "mahalanobis_sq", "match_descriptors", "prepare_cloud", "ransac", "refine", "register",
+    "register_cascade", "robust_fit", "se3_exp", "se3_log", "threshold_checks", "verify",
 ]

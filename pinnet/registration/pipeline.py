@@ -108,18 +108,18 @@ def register(source: Description, target: Description, source_cloud: PreparedClo
         other = refine(coarse_from_matches(source, target, coarse.matches,
                                            replace(config, robust=config.second_robust)),
                        source_cloud, target_cloud, config)
-        result = _better(result, other, config.inlier_radius)
+        result = better_of(result, other, config.inlier_radius)
     up = config.upright
     if up is not None and result.num_correspondence_inliers < up.below:
         hypothesis = upright_coarse(source, target, coarse.matches, up, config.calibration)
         if hypothesis is not None:
             T, fit, cov = hypothesis
             other = refine(CoarseAlignment(T, coarse.matches, fit, cov), source_cloud, target_cloud, config)
-            result = _better(result, other, config.inlier_radius)
+            result = better_of(result, other, config.inlier_radius)
     return result
 
 
-def _better(first: RegistrationResult, second: RegistrationResult, radius: float) -> RegistrationResult:
+def better_of(first: RegistrationResult, second: RegistrationResult, radius: float) -> RegistrationResult:
     """Of two refinements of one pair: when GICP took both to the same pose, the one whose
     coarse step kept more consistent correspondences (what verification counts); otherwise the
     pose that leaves more source structure on the target. Ties keep the first."""

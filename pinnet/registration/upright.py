@@ -31,7 +31,7 @@ How (:func:`upright_coarse`):
 and ``second_robust``'s) kept fewer consistent correspondences than ``UprightConfig.below``
 (10: the count PinNet's verification asks, so a PinNet pair that verifies on its count is
 never re-registered; FPFH's verification asks 8, so FPFH pairs with 8-9 are re-registered
-too), then keeps the better of the two GICP results (``pipeline._better``).
+too), then keeps the better of the two GICP results (``pipeline.better_of``).
 
 Measured on validation worlds first (VLP-16, sensors <= 20 m apart, source turned by a random
 yaw; docs/BENCHMARKS.md, "The upright hypothesis"): 111 of 120 pairs registered by the

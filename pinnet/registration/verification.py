@@ -75,6 +75,10 @@ class VerificationConfig:
         return TUNED.get(describer, cls())
 
 
+#: The correspondence-free stage of a registration cascade (``correlative.py``): it counts no
+#: correspondences, so only its inlier ratio and chi^2 can verify it.
+CORRELATIVE = "correlative"
+
 #: Thresholds per describer, each chosen on validation worlds by ``pinnet.registration.tuning``
 #: for that describer's keypoints and correspondences. A describer's registrations differ (PinNet
 #: keeps a few hundred keypoints, FPFH a thousand), so one describer's thresholds do not fit another.
@@ -97,6 +101,14 @@ TUNED: dict[str, VerificationConfig] = {
     # Retune whenever the weights change (docs/TRAINING.md, "Shipped weights").
     "pinnet": VerificationConfig(min_inlier_ratio=0.36, max_gicp_error=120.0, min_correspondence_inliers=10,
                                  overlap_inlier_ratio=0.71),
+    # The correlative search (no correspondences, so no count): ``python bench/describer_cascade.py``
+    # on validation worlds 150-159 + 170-174 (HDL-64 <= 5 m: 208 loops, 358 wrong candidates) and
+    # 160-174 (VLP-16 <= 20 m, any yaw: 120 loops, 270 wrong). The search maximises overlap over
+    # every yaw and shift, so wrong candidates reach higher ratios than under descriptor
+    # correspondences: at most 0.389 (HDL-64) and 0.356 (VLP-16); the lowest right HDL-64 loop
+    # pose has 0.505. The threshold is the middle of that gap, 0.45 (rule 1 of
+    # ``tuning.choose_thresholds``, over both sensors' wrong poses); the chi^2 gate is FPFH's.
+    CORRELATIVE: VerificationConfig(min_inlier_ratio=0.45, max_gicp_error=290.0, min_correspondence_inliers=0),
 }
 
 
