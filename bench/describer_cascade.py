@@ -12,7 +12,8 @@ nearest by PinNet's d(P, Q) among the world's drawn scans (what a retrieval stag
 "hard"). ``--random-yaw`` turns every scan about its sensor by its own random yaw (0-360 deg),
 so relative rotations span up to 180 deg. Recall: RE < 5 deg and TE < 2 m after GICP; a
 registration is accepted by its describer's thresholds (``VerificationConfig.for_describer``);
-"accepted with a wrong pose" counts accepted candidates of any kind whose pose is not within
+a cascade also accepts a pair when two stages' rejected registrations agree on its pose
+(``AgreementConfig``); "accepted with a wrong pose" counts accepted candidates of any kind whose pose is not within
 the recall bounds of the truth. Time per candidate: the description of both scans by every
 describer the candidate reached (each scan is described once and its time charged to every
 candidate that uses it, as if described for it) plus the registration(s), median over loops.
@@ -47,6 +48,7 @@ from pinnet.registration import (  # noqa: E402
     register,
     register_cascade,
     se3_exp,
+    verify,
 )
 from pinnet.registration.correlative import correlative_register  # noqa: E402
 from pinnet.registration.simulated import simulated_pairs  # noqa: E402
@@ -89,6 +91,8 @@ def main() -> None:
     ap.add_argument("--far", type=int, default=10, help="random pairs > 30 m apart per world")
     ap.add_argument("--random-yaw", action="store_true", help="turn every scan by its own random yaw")
     ap.add_argument("--threads", type=int, default=1, help="describer threads")
+    ap.add_argument("--records", default=None, metavar="PKL", help="also pickle every candidate's registrations "
+                    "by each stage (poses, inlier ratios, verdicts) for offline study")
     args = ap.parse_args()
     seeds = parse_seeds(args.seeds)
     t_start = time.perf_counter()
@@ -98,6 +102,7 @@ def main() -> None:
     rng = np.random.default_rng(7)
     rows = {name: [] for name in ORDERS}   # per candidate: (ok, accepted, stages reached, seconds, TE, RE)
     ratios: dict[str, list] = {}           # stage -> [(kind, pose right, inlier ratio)]
+    records: list[dict] = []               # per candidate, every stage's registration (--records)
     kinds: list[str] = []
     for seed in seeds:
         scans, jobs = world_candidates(seed, args, rng)
@@ -143,9 +148,14 @@ def main() -> None:
                 re, te = registration_errors(c.result.T[None], T_gt[None])
                 rows[label].append((bool(re[0] < 5.0 and te[0] < 2.0), c.verdict.accepted, len(c.tried), seconds,
                                     float(te[0]), float(re[0])))
+            record = dict(seed=seed, kind=kind, T_gt=T_gt, stages={})
             for n, (r, _) in done.items():   # what each stage's inlier ratio says, for its threshold
                 re, te = registration_errors(r.T[None], T_gt[None])
                 ratios.setdefault(n, []).append((kind, bool(re[0] < 5.0 and te[0] < 2.0), r.inlier_ratio))
+                v = verify(r, verification[n])
+                record["stages"][n] = dict(T=r.T, inlier_ratio=r.inlier_ratio, accepted=v.accepted,
+                                           gicp_error_ok=v.gicp_error_ok, count=r.num_correspondence_inliers)
+            records.append(record)
             bar.update()
         bar.close()
     kinds_a = np.array(kinds)
@@ -174,6 +184,10 @@ def main() -> None:
         top = max(wrong_ir, default=float("nan"))
         print(f"| {n} | {top:.3f} | {min(right_ir, default=float('nan')):.3f} "
               f"| {sum(ir > top for ir in right_ir)}/{len(right_ir)} |")
+    if args.records:
+        import pickle
+
+        Path(args.records).write_bytes(pickle.dumps(records))
     print(f"\n(total {time.perf_counter() - t_start:.0f} s)")
 
 

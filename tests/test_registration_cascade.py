@@ -18,7 +18,7 @@ from pinnet.registration import (
     register_cascade,
     verify,
 )
-from pinnet.registration.cascade import correlative_stage, descriptor_stage
+from pinnet.registration.cascade import AgreementConfig, correlative_stage, descriptor_stage
 from pinnet.registration.pipeline import better_of
 
 FPFH_CHECKS = VerificationConfig.for_describer("fpfh")
@@ -41,6 +41,10 @@ def turned_pair(fpfh_real_pair):
 def _shuffled(desc: Description, seed: int) -> Description:
     order = np.random.default_rng(seed).permutation(len(desc))
     return Description(desc.keypoints, desc.descriptors[order], desc.scores)
+
+
+def _displaced(desc: Description, shift) -> Description:
+    return Description(desc.keypoints + np.float32(shift), desc.descriptors, desc.scores)
 
 
 def _stage(name, source, target, clouds, calls=None):
@@ -84,13 +88,28 @@ def test_with_no_describer_verified_the_better_rejected_registration_is_returned
     np.testing.assert_allclose(got.result.T, expected.T, atol=1e-9)
 
 
-def test_a_pair_no_describer_can_verify_is_registered_by_the_correlative_search(turned_pair):
-    desc, decoy, tgt_desc, cloud, tgt_cloud, T_true = turned_pair
-    other = _shuffled(desc, 7)
+def test_a_pair_no_describer_can_register_gets_the_correlative_pose_unverified(turned_pair):
+    desc, _, tgt_desc, cloud, tgt_cloud, T_true = turned_pair
     clouds = (cloud, tgt_cloud)
-    got = register_cascade([_stage("decoy", decoy, tgt_desc, clouds), _stage("other decoy", other, tgt_desc, clouds),
+    # two describers whose (consistent) correspondences put the source 20 m off, two ways
+    east, north = _displaced(desc, [20.0, 0.0, 0.0]), _displaced(desc, [0.0, 20.0, 0.0])
+    got = register_cascade([_stage("east", east, tgt_desc, clouds), _stage("north", north, tgt_desc, clouds),
                             correlative_stage(cloud, tgt_cloud)])
-    assert got.verdict.accepted and got.describer == "correlative" and len(got.tried) == 3
+    # nothing agrees with the correlative pose, and its own overlap does not verify it
+    assert not got.verdict.accepted and got.describer == "correlative" and len(got.tried) == 3
+    re, te = registration_errors(got.result.T, T_true)
+    assert te[0] < 0.10 and re[0] < 1.0, (re, te)
+
+
+@pytest.mark.parametrize("agreement", [AgreementConfig(), None], ids=["agreement", "no-agreement"])
+def test_a_rejected_pose_that_a_later_stage_finds_again_is_accepted(turned_pair, agreement):
+    desc, _, tgt_desc, cloud, tgt_cloud, T_true = turned_pair
+    strict = VerificationConfig(min_inlier_ratio=1.01)        # rejects FPFH's (right) registration
+    first = descriptor_stage("strict fpfh", lambda: (desc, tgt_desc), cloud, tgt_cloud, RegistrationConfig(), strict)
+    got = register_cascade([first, correlative_stage(cloud, tgt_cloud)], agreement=agreement)
+    assert got.verdict.accepted == (agreement is not None)
+    assert got.verdict.agreed_with == ("strict fpfh" if agreement is not None else None)
+    assert got.verdict.reasons == (() if agreement is not None else ("inlier ratio below threshold",))
     re, te = registration_errors(got.result.T, T_true)
     assert te[0] < 0.10 and re[0] < 1.0, (re, te)
 

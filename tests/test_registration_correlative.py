@@ -1,5 +1,5 @@
 """The correlative bird's-eye-view search registers a pair from its clouds alone, whatever
-the yaw between them, and is verified by its inlier ratio alone."""
+the yaw between them; its own overlap never verifies it (it is what the search maximises)."""
 
 from __future__ import annotations
 
@@ -22,18 +22,8 @@ def test_the_real_pair_turned_by_any_yaw_is_registered_without_correspondences(f
     re, te = registration_errors(r.T, T_ref @ np.linalg.inv(A))
     assert te[0] < 0.10 and re[0] < 1.0, (re, te)
     assert r.num_correspondences == 0 and r.num_correspondence_inliers == 0 and np.isnan(r.descriptor_distance)
-    assert verify(r, VerificationConfig.for_describer("correlative")).accepted
-
-
-def test_two_unrelated_scenes_are_not_verified(fpfh_real_pair, town_world):
-    from pinnet.simulator import sensor_profile
-    from pinnet.simulator.lidar import LidarSimulator
-
-    src, _, tgt_cloud, _, _ = fpfh_real_pair
-    street = LidarSimulator(town_world, sensor_profile("vlp16")).scan(np.eye(4), 0.0, 0, np.random.default_rng(0))
-    street = street[np.linalg.norm(street[:, :3], axis=1) > 0.5]
-    r = correlative_register(prepare_cloud(street), tgt_cloud)     # a simulated street onto a real room
-    assert not verify(r, VerificationConfig.for_describer("correlative")).accepted
+    verdict = verify(r, VerificationConfig.for_describer("correlative"))
+    assert r.inlier_ratio > 0.7 and verdict.gicp_error_ok and not verdict.accepted    # right, yet not on its own
 
 
 def test_peaks_closer_in_yaw_than_the_separation_count_once_across_the_full_turn():

@@ -10,6 +10,11 @@ the next one on the same prepared clouds, and so on:
   (:meth:`VerificationConfig.for_describer`: describers keep different numbers of keypoints
   and consistent correspondences, and the correlative search counts none, so each is judged
   by the thresholds chosen for it);
+* when a stage's registration is rejected but lands on the same pose as an earlier stage's
+  (rejected) one, with enough structure overlap (:class:`AgreementConfig`), it is accepted:
+  two independent ways of finding the pose agree. This is what verifies the correlative
+  search's poses, whose overlap score alone does not: the search maximises overlap over every
+  yaw and shift, so on repetitive scenes a wrong pose can overlap as much as a right one;
 * when none is accepted, the better of the rejected ones (:func:`pipeline.better_of`: the
   same pose -> more consistent correspondences, otherwise more source structure on the
   target), so a caller that wants a pose anyway (register-pairs' ``T``) gets the likelier one.
@@ -21,13 +26,13 @@ the first stage verifies costs what it cost before.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from pinnet.description import Description
 
 from .correlative import CorrelativeConfig, correlative_register
 from .gicp import PreparedCloud
-from .pipeline import RegistrationConfig, better_of, register
+from .pipeline import RegistrationConfig, better_of, register, same_pose
 from .results import RegistrationResult
 from .verification import CORRELATIVE, Verdict, VerificationConfig, verify
 
@@ -69,13 +74,25 @@ class CascadeResult:
     tried: tuple[str, ...]      # the stages that registered the pair, in order
 
 
-def register_cascade(stages: Sequence[Stage], inlier_radius: float = RegistrationConfig.inlier_radius) \
-        -> CascadeResult:
-    """Register a pair with each stage in turn until one is verified (module docstring);
-    ``inlier_radius`` as the stages' ``RegistrationConfig`` (for :func:`better_of`)."""
+@dataclass(frozen=True)
+class AgreementConfig:
+    """When two stages' rejected registrations of a pair land on the same pose, the pair is
+    accepted: two independent ways of finding it agree (module docstring)."""
+
+    min_inlier_ratio: float = 0.30   # the agreeing pose still has to overlap this much (structure)
+    degrees: float = 1.0             # "the same pose": within this rotation ...
+    # ... and within the stages' RegistrationConfig.inlier_radius (0.5 m) of translation
+
+
+def register_cascade(stages: Sequence[Stage], inlier_radius: float = RegistrationConfig.inlier_radius,
+                     agreement: AgreementConfig | None = AgreementConfig()) -> CascadeResult:
+    """Register a pair with each stage in turn until one is verified, or until a stage's pose
+    agrees with an earlier stage's (``agreement``; None: off) (module docstring);
+    ``inlier_radius`` as the stages' ``RegistrationConfig``."""
     if not stages:
         raise ValueError("a registration cascade needs at least one stage")
     best: CascadeResult | None = None
+    earlier: list[tuple[str, RegistrationResult]] = []
     tried: list[str] = []
     for stage in stages:
         result = stage.register()
@@ -83,6 +100,13 @@ def register_cascade(stages: Sequence[Stage], inlier_radius: float = Registratio
         tried.append(stage.name)
         if verdict.accepted:
             return CascadeResult(result, verdict, stage.name, tuple(tried))
+        if agreement is not None and verdict.gicp_error_ok and result.inlier_ratio >= agreement.min_inlier_ratio:
+            partner = next((name for name, other in earlier
+                            if same_pose(other.T, result.T, inlier_radius, agreement.degrees)), None)
+            if partner is not None:
+                return CascadeResult(result, replace(verdict, accepted=True, agreed_with=partner), stage.name,
+                                     tuple(tried))
+        earlier.append((stage.name, result))
         if best is None or better_of(best.result, result, inlier_radius) is result:
             best = CascadeResult(result, verdict, stage.name, ())
     assert best is not None

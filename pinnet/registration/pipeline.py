@@ -123,7 +123,12 @@ def better_of(first: RegistrationResult, second: RegistrationResult, radius: flo
     """Of two refinements of one pair: when GICP took both to the same pose, the one whose
     coarse step kept more consistent correspondences (what verification counts); otherwise the
     pose that leaves more source structure on the target. Ties keep the first."""
-    D = invert(first.T) @ second.T
-    if np.linalg.norm(D[:3, 3]) < radius and np.linalg.norm(so3_log(D[:3, :3])) < np.radians(1.0):
+    if same_pose(first.T, second.T, radius):
         return second if second.num_correspondence_inliers > first.num_correspondence_inliers else first
     return second if second.inlier_ratio > first.inlier_ratio else first
+
+
+def same_pose(A: np.ndarray, B: np.ndarray, radius: float, degrees: float = 1.0) -> bool:
+    """Two poses within ``radius`` m and ``degrees`` of each other (what GICP lands on twice)."""
+    D = invert(A) @ B
+    return bool(np.linalg.norm(D[:3, 3]) < radius and np.linalg.norm(so3_log(D[:3, :3])) < np.radians(degrees))

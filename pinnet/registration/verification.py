@@ -101,14 +101,13 @@ TUNED: dict[str, VerificationConfig] = {
     # Retune whenever the weights change (docs/TRAINING.md, "Shipped weights").
     "pinnet": VerificationConfig(min_inlier_ratio=0.36, max_gicp_error=120.0, min_correspondence_inliers=10,
                                  overlap_inlier_ratio=0.71),
-    # The correlative search (no correspondences, so no count): ``python bench/describer_cascade.py``
-    # on validation worlds 150-159 + 170-174 (HDL-64 <= 5 m: 208 loops, 358 wrong candidates) and
-    # 160-174 (VLP-16 <= 20 m, any yaw: 120 loops, 270 wrong). The search maximises overlap over
-    # every yaw and shift, so wrong candidates reach higher ratios than under descriptor
-    # correspondences: at most 0.389 (HDL-64) and 0.356 (VLP-16); the lowest right HDL-64 loop
-    # pose has 0.505. The threshold is the middle of that gap, 0.45 (rule 1 of
-    # ``tuning.choose_thresholds``, over both sensors' wrong poses); the chi^2 gate is FPFH's.
-    CORRELATIVE: VerificationConfig(min_inlier_ratio=0.45, max_gicp_error=290.0, min_correspondence_inliers=0),
+    # The correlative search is never accepted on its own thresholds: it maximises structure
+    # overlap over every yaw and shift, so its overlap is no evidence -- on validation worlds
+    # (``bench/describer_cascade.py``) wrong candidates reached 0.389 (HDL-64) and 0.356 (VLP-16),
+    # and on held-out worlds 240-244 aliased wrong poses of sparse VLP-16 scans 0.52 (6 of 170
+    # accepted at the 0.45 first chosen on validation; docs/BENCHMARKS.md, "Registration
+    # cascade"). Its poses are accepted when another stage found the same one (cascade.py).
+    CORRELATIVE: VerificationConfig(min_inlier_ratio=float("inf"), max_gicp_error=290.0, min_correspondence_inliers=0),
 }
 
 
@@ -118,10 +117,13 @@ class Verdict:
     inlier_ratio_ok: bool
     gicp_error_ok: bool
     coarse_ok: bool
+    agreed_with: str | None = None   # accepted because this earlier stage found the same pose (cascade.py)
 
     @property
     def reasons(self) -> tuple[str, ...]:
         """Why the candidate was rejected (empty when accepted)."""
+        if self.accepted:
+            return ()
         out = []
         if not self.inlier_ratio_ok:
             out.append("inlier ratio below threshold")
