@@ -79,7 +79,13 @@ class AgreementConfig:
     """When two stages' rejected registrations of a pair land on the same pose, the pair is
     accepted: two independent ways of finding it agree (module docstring)."""
 
-    min_inlier_ratio: float = 0.30   # the agreeing pose still has to overlap this much (structure)
+    # The agreeing pose still has to overlap this much (structure voxels). Agreement is not
+    # independence: GICP can carry two stages' coarse poses into the same wrong basin. On the
+    # validation worlds (``bench/describer_cascade.py --records``: HDL-64 150-159 + 170-174, 566
+    # candidates; VLP-16 160-174, 390) two stages agreed on a wrong pose 16 times, at ratios
+    # up to 0.349 (VLP-16; 0.197 HDL-64): the threshold is just above that, 0.36 -- which is
+    # also PinNet's own ``min_inlier_ratio``. Loops kept there: 314 / 328 (270 without agreement).
+    min_inlier_ratio: float = 0.36
     degrees: float = 1.0             # "the same pose": within this rotation ...
     # ... and within the stages' RegistrationConfig.inlier_radius (0.5 m) of translation
 
