@@ -12,8 +12,8 @@ nearest by PinNet's d(P, Q) among the world's drawn scans (what a retrieval stag
 "hard"). ``--random-yaw`` turns every scan about its sensor by its own random yaw (0-360 deg),
 so relative rotations span up to 180 deg. Recall: RE < 5 deg and TE < 2 m after GICP; a
 registration is accepted by its describer's thresholds (``VerificationConfig.for_describer``);
-a cascade also accepts a pair when two stages' rejected registrations agree on its pose
-(``AgreementConfig``); "accepted with a wrong pose" counts accepted candidates of any kind whose pose is not within
+the last row also accepts a pair when two stages' rejected registrations agree on its pose
+(``AgreementConfig``, opt-in); "accepted with a wrong pose" counts accepted candidates of any kind whose pose is not within
 the recall bounds of the truth. Time per candidate: the description of both scans by every
 describer the candidate reached (each scan is described once and its time charged to every
 candidate that uses it, as if described for it) plus the registration(s), median over loops.
@@ -50,16 +50,19 @@ from pinnet.registration import (  # noqa: E402
     se3_exp,
     verify,
 )
+from pinnet.registration.cascade import AgreementConfig  # noqa: E402
 from pinnet.registration.correlative import correlative_register  # noqa: E402
 from pinnet.registration.simulated import simulated_pairs  # noqa: E402
 from pinnet.registration.tuning import STYLES  # noqa: E402
 from pinnet.registration.verification import CORRELATIVE  # noqa: E402
 from pinnet.training.splits import parse_seeds  # noqa: E402
 
-ORDERS = {"PinNet": ("pinnet",), "FPFH": ("fpfh",), "correlative search": (CORRELATIVE,),
-          "PinNet, then FPFH": ("pinnet", "fpfh"), "FPFH, then PinNet": ("fpfh", "pinnet"),
-          "PinNet, then correlative": ("pinnet", CORRELATIVE),
-          "PinNet, then FPFH, then correlative": ("pinnet", "fpfh", CORRELATIVE)}
+CASCADE = ("pinnet", "fpfh", CORRELATIVE)   # register-pairs' default
+ORDERS = {"PinNet": (("pinnet",), None), "FPFH": (("fpfh",), None), "correlative search": ((CORRELATIVE,), None),
+          "PinNet, then FPFH": (("pinnet", "fpfh"), None), "FPFH, then PinNet": (("fpfh", "pinnet"), None),
+          "PinNet, then correlative": (("pinnet", CORRELATIVE), None),
+          "PinNet, then FPFH, then correlative (default)": (CASCADE, None),
+          "the default, with agreement (opt-in)": (CASCADE, AgreementConfig())}
 
 
 def world_candidates(seed: int, args, rng: np.random.Generator) -> tuple[dict, list]:  # noqa: ANN001
@@ -140,9 +143,9 @@ def main() -> None:
                     done[name] = (r, time.perf_counter() - t)
                 return done[name][0]
 
-            for label, order in ORDERS.items():
+            for label, (order, agreement) in ORDERS.items():
                 stages = [Stage(n, lambda n=n: made(n), verification[n]) for n in order]
-                c = register_cascade(stages, cfg.inlier_radius)
+                c = register_cascade(stages, cfg.inlier_radius, agreement)
                 seconds = sum(done[n][1] + (0.0 if n == CORRELATIVE else desc_s[n, a] + desc_s[n, b])
                               for n in c.tried)
                 re, te = registration_errors(c.result.T[None], T_gt[None])

@@ -10,11 +10,13 @@ the next one on the same prepared clouds, and so on:
   (:meth:`VerificationConfig.for_describer`: describers keep different numbers of keypoints
   and consistent correspondences, and the correlative search counts none, so each is judged
   by the thresholds chosen for it);
-* when a stage's registration is rejected but lands on the same pose as an earlier stage's
-  (rejected) one, with enough structure overlap (:class:`AgreementConfig`), it is accepted:
-  two independent ways of finding the pose agree. This is what verifies the correlative
-  search's poses, whose overlap score alone does not: the search maximises overlap over every
-  yaw and shift, so on repetitive scenes a wrong pose can overlap as much as a right one;
+* the correlative search's own overlap never verifies it: the search maximises overlap over
+  every yaw and shift, so in repetitive or corridor-like scenes a wrong pose can overlap as
+  much as a right one. Its pose is what a pair gets when no stage verifies one (below);
+* optionally (``agreement``, off by default), a rejected registration that lands on the same
+  pose as an earlier stage's is accepted. Off because agreement is not independence: GICP
+  carries two coarse poses into the same wrong basin often enough that on held-out sparse
+  16-beam scans it accepted wrong poses (docs/BENCHMARKS.md, "Registration cascade");
 * when none is accepted, the better of the rejected ones (:func:`pipeline.better_of`: the
   same pose -> more consistent correspondences, otherwise more source structure on the
   target), so a caller that wants a pose anyway (register-pairs' ``T``) gets the likelier one.
@@ -77,21 +79,22 @@ class CascadeResult:
 @dataclass(frozen=True)
 class AgreementConfig:
     """When two stages' rejected registrations of a pair land on the same pose, the pair is
-    accepted: two independent ways of finding it agree (module docstring)."""
+    accepted (module docstring: opt-in; it accepted wrong poses on held-out 16-beam scans)."""
 
     # The agreeing pose still has to overlap this much (structure voxels). Agreement is not
     # independence: GICP can carry two stages' coarse poses into the same wrong basin. On the
     # validation worlds (``bench/describer_cascade.py --records``: HDL-64 150-159 + 170-174, 566
     # candidates; VLP-16 160-174, 390) two stages agreed on a wrong pose 16 times, at ratios
     # up to 0.349 (VLP-16; 0.197 HDL-64): the threshold is just above that, 0.36 -- which is
-    # also PinNet's own ``min_inlier_ratio``. Loops kept there: 314 / 328 (270 without agreement).
+    # also PinNet's own ``min_inlier_ratio``. Loops kept there: 314 / 328 (270 without agreement);
+    # on held-out worlds 245-249 it let 3 wrong VLP-16 poses through, hence off by default.
     min_inlier_ratio: float = 0.36
     degrees: float = 1.0             # "the same pose": within this rotation ...
     # ... and within the stages' RegistrationConfig.inlier_radius (0.5 m) of translation
 
 
 def register_cascade(stages: Sequence[Stage], inlier_radius: float = RegistrationConfig.inlier_radius,
-                     agreement: AgreementConfig | None = AgreementConfig()) -> CascadeResult:
+                     agreement: AgreementConfig | None = None) -> CascadeResult:
     """Register a pair with each stage in turn until one is verified, or until a stage's pose
     agrees with an earlier stage's (``agreement``; None: off) (module docstring);
     ``inlier_radius`` as the stages' ``RegistrationConfig``."""
