@@ -69,8 +69,8 @@ from pinnet.registration import (  # noqa: E402
     prepare_cloud,
     refine,
     register,
-    robust_fit,
     register_cascade,
+    robust_fit,
     se3_exp,
     verify,
 )

@@ -305,6 +305,10 @@ def detect_loops(
     print(summary.line())
 
 
+_DEFAULT_FALLBACK = "fpfh,correlative"
+_FALLBACK_STAGES = ("pinnet", "fpfh", "correlative")
+
+
 @app.command("register-pairs", epilog="Example: pinnet register-pairs sim7/robot0 --pairs pairs.txt --out reg.jsonl "
                                       "--describer fpfh --fallback none   (pairs.txt: lines 'i j')")
 def register_pairs(
@@ -317,19 +321,23 @@ def register_pairs(
                                          "consistency clique cannot pin down: one coarse pose, as before "
                                          "2026-12-24 and in detect-loops."),
     describer: str = typer.Option("pinnet", "--describer", help=_DESCRIBER_HELP),
-    fallback: str = typer.Option("fpfh,correlative", "--fallback",
+    fallback: str = typer.Option(_DEFAULT_FALLBACK, "--fallback",
                                  help="Later stages, in order, for the pairs whose registration verification "
                                       "rejects: describers (pinnet, fpfh) and 'correlative' (a search over yaw "
                                       "and translation needing no correspondences), comma-separated, or 'none'. "
-                                      "The first pose its own checks accept is kept. The --describer is left out "
-                                      "of the list; not with --no-gicp (the checks come after GICP)."),
+                                      "The first pose its own stage's checks accept is kept; the correlative "
+                                      "search never verifies a pair on its own overlap, so it gives a pair no "
+                                      "describer verifies a likelier T but leaves it \"accepted\": false (and "
+                                      "costs ~0.3 s for each such pair). The --describer is left out of the "
+                                      "list. Not with --no-gicp (the checks come after GICP); the default is "
+                                      "then dropped."),
     weights: Path | None = typer.Option(None, "--weights", help=_WEIGHTS_HELP),
     threads: int = typer.Option(2, "--threads", min=1, help="Threads for the describer."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Register frame pairs of the sequence folder SEQ (its pose file is never read): {"source",
-    "target", "T" (target-from-source), "inlier_ratio", "gicp_error", "accepted", "describer" (whose
-    correspondences gave T), "time_ms"} per pair."""
+    "target", "T" (target-from-source), "inlier_ratio", "gicp_error", "accepted", "describer" (the
+    stage that gave T), "time_ms"} per pair."""
     _single_threaded_blas()
     from pinnet.batch.describers import DescriberUnavailable
     from pinnet.batch.register_pairs import RegisterPairsConfig, register_pairs as run
@@ -340,16 +348,29 @@ def register_pairs(
         cfg = RegisterPairsConfig(describer=describer, weights=None if weights is None else str(weights),
                                   threads=threads, gicp=not no_gicp,
                                   registration=RegistrationConfig(upright=None) if no_upright else RegistrationConfig(),
-                                  fallbacks=() if no_gicp else _fallback_stages(fallback, describer))
+                                  fallbacks=_fallback_stages(fallback, describer, no_gicp))
         summary = run(seq, pairs, out, cfg, progress=not quiet)
     except (DescriberUnavailable, DatasetError, ValueError) as exc:
         raise _batch_failure(exc) from None
     print(summary.line())
 
 
-def _fallback_stages(text: str, describer: str) -> tuple[str, ...]:
+def _fallback_stages(text: str, describer: str, no_gicp: bool) -> tuple[str, ...]:
+    """--fallback as stage names; the --describer dropped. With --no-gicp the default is
+    dropped silently and anything else given is an error (the checks come after GICP)."""
     names = [x.strip() for x in text.split(",") if x.strip()]
-    return () if names == ["none"] else tuple(x for x in names if x != describer)
+    if names == ["none"]:
+        return ()
+    bad = [x for x in names if x not in _FALLBACK_STAGES]
+    if bad:
+        raise ValueError(f"--fallback: unknown stage {bad[0]!r}; choose from {', '.join(_FALLBACK_STAGES)} "
+                         "(comma-separated) or none")
+    if no_gicp:
+        if text != _DEFAULT_FALLBACK:
+            raise ValueError("--fallback needs GICP (its checks come after GICP): drop --no-gicp or pass "
+                             "--fallback none")
+        return ()
+    return tuple(x for x in names if x != describer)
 
 
 @app.command(epilog="Examples: pinnet evaluate --loops loops.jsonl --gt sim7/robot0 --plot pr.png --json pr.json; "

@@ -131,3 +131,56 @@ def test_a_fallback_that_cannot_work_is_refused_before_any_work(revisit_sequence
     with pytest.raises(ValueError, match=message):
         register_pairs(revisit_sequence.seq, pair_file, out, _pairs_config(**kw), progress=False)
     assert not out.exists()
+
+
+@pytest.mark.timeout(120)
+def test_time_ms_leaves_out_the_fallback_describers_descriptions(revisit_sequence, pair_file, tmp_path, monkeypatch):
+    import time
+
+    from pinnet.batch import register_pairs as module
+    from pinnet.batch.register_pairs import register_pairs
+    from pinnet.registration import VerificationConfig
+
+    real = module.make_describer
+
+    def slow(name, *args, **kwargs):        # a fallback describer that takes 0.5 s per frame
+        d = real(name, *args, **kwargs)
+        describe = d.describe
+        d.describe = lambda scan: (time.sleep(0.5), describe(scan))[1]
+        return d
+
+    monkeypatch.setattr(module, "make_describer", slow)
+    out = tmp_path / "reg.jsonl"
+    summary = register_pairs(revisit_sequence.seq, pair_file, out,
+                             _pairs_config(fallbacks=("pinnet",), verification=VerificationConfig(min_inlier_ratio=1.01)),
+                             progress=False)
+    assert summary.timings_ms["describe pinnet"]["median"] >= 500
+    assert all(json.loads(line)["time_ms"] < 500 for line in out.read_text().splitlines())
+
+
+@pytest.mark.parametrize("extra", [["--fallback", "none"], ["--fallback", "fpfh,correlative"],  # fpfh dropped
+                                   ["--no-gicp"]])                                              # default dropped
+def test_the_cli_fallback_list_is_parsed_and_the_describer_left_out(revisit_sequence, pair_file, tmp_path, extra,
+                                                                     monkeypatch):
+    from pinnet.batch import register_pairs as module
+
+    seen = []
+    real = module.register_pairs
+
+    def recorded(seq, pairs, out, cfg, **kwargs):
+        seen.append(cfg.fallbacks)
+        return real(seq, pairs, out, cfg, **kwargs)
+
+    monkeypatch.setattr(module, "register_pairs", recorded)
+    res = _run(revisit_sequence.seq, pair_file, tmp_path / "reg.jsonl", *extra)
+    assert res.exit_code == 0, res.output
+    assert seen == [() if extra[0] != "--fallback" or extra[1] == "none" else ("correlative",)]
+
+
+@pytest.mark.parametrize("extra, message", [(["--fallback", "sift"], "unknown stage 'sift'"),
+                                            (["--fallback", "correlative", "--no-gicp"], "needs GICP")])
+def test_a_bad_cli_fallback_list_fails_before_any_work(revisit_sequence, pair_file, tmp_path, extra, message):
+    out = tmp_path / "reg.jsonl"
+    res = _run(revisit_sequence.seq, pair_file, out, *extra)
+    assert res.exit_code == 2 and message in res.output, res.output
+    assert not out.exists()

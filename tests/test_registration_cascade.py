@@ -110,6 +110,9 @@ def test_a_rejected_pose_that_a_later_stage_finds_again_is_accepted(turned_pair,
     assert got.verdict.accepted == (agreement is not None)
     assert got.verdict.agreed_with == ("strict fpfh" if agreement is not None else None)
     assert got.verdict.reasons == (() if agreement is not None else ("inlier ratio below threshold",))
+    # agreeing: the later stage's pose; not: the same pose, so better_of keeps the one that
+    # counted more consistent correspondences (FPFH's; the search counts none)
+    assert got.describer == ("correlative" if agreement is not None else "strict fpfh")
     re, te = registration_errors(got.result.T, T_true)
     assert te[0] < 0.10 and re[0] < 1.0, (re, te)
 

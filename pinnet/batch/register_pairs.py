@@ -65,11 +65,13 @@ __all__ = ["RegisterPairsConfig", "RegisterPairsSummary", "register_pairs"]
 @dataclass(frozen=True)
 class RegisterPairsConfig:
     describer: str = "fpfh"          # pinnet | fpfh
-    weights: str | None = None
+    weights: str | None = None       # PinNet's, whichever stage it is
     threads: int | None = None
     gicp: bool = True
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
-    verification: VerificationConfig | None = None   # None: VerificationConfig.for_describer(describer)
+    # The first stage's thresholds (None: VerificationConfig.for_describer(describer)); later
+    # stages are verified by their own tuned ones.
+    verification: VerificationConfig | None = None
     # Later stages for the pairs whose registration verification rejects, in order: describer
     # names or "correlative" (module docstring; ``pinnet.registration.cascade``). Empty: the
     # first describer alone, as before 2026-12-24.
@@ -81,7 +83,9 @@ class RegisterPairsSummary:
     out: str
     pairs: int
     accepted: int
-    timings_ms: dict[str, dict[str, float]]   # describe / prepare per frame, register per pair
+    # describe (the first describer) / prepare per frame, register per pair, and
+    # "describe <name>" per frame a later describer described
+    timings_ms: dict[str, dict[str, float]]
     wall_s: float
 
     def to_dict(self) -> dict[str, Any]:
@@ -101,7 +105,10 @@ def register_pairs(sequence: str | PathLike[str], pairs: str | PathLike[str], ou
     t_start = time.perf_counter()
     seq = open_scans(sequence)
     todo = read_pairs(pairs, len(seq))                      # bad input fails before any work
-    local = describer or make_describer(config.describer, config.weights, config.threads)
+    if config.weights is not None and "pinnet" not in (config.describer, *config.fallbacks):
+        raise ValueError("weights are for PinNet, which is neither the describer nor a fallback")
+    local = describer or make_describer(config.describer, config.weights if config.describer == "pinnet" else None,
+                                        config.threads)
     later = _fallback_describers(config, local)
     reg_cfg = config.registration
     timer = StageTimer()
@@ -120,7 +127,7 @@ def register_pairs(sequence: str | PathLike[str], pairs: str | PathLike[str], ou
             with timer("prepare"):
                 g = reg_cfg.gicp
                 cloud = prepare_cloud(scan, g.voxel, g.num_neighbors, g.num_threads)
-            frames[index] = _Frame(scan, desc, cloud)
+            frames[index] = _Frame(scan if later else None, desc, cloud)   # the scan only for later describers
         return frames[index]
 
     described_ms = 0.0   # later describers' descriptions made during this pair
@@ -193,7 +200,7 @@ def register_pairs(sequence: str | PathLike[str], pairs: str | PathLike[str], ou
 class _Frame:
     """What a frame's pairs need: its scan (for later describers), description and cloud."""
 
-    scan: np.ndarray
+    scan: np.ndarray | None
     description: Description
     cloud: PreparedCloud
     later: dict[str, Description] = field(default_factory=dict)   # later describers', made when needed
@@ -211,5 +218,6 @@ def _fallback_describers(config: RegisterPairsConfig, local: LocalDescriber) \
         if name in names:
             raise ValueError(f"fallback {name!r} is already a stage of the cascade ({' -> '.join(names)})")
         names.append(name)
-        out.append((name, None if name == CORRELATIVE else make_describer(name, None, config.threads)))
+        out.append((name, None if name == CORRELATIVE
+                    else make_describer(name, config.weights if name == "pinnet" else None, config.threads)))
     return out

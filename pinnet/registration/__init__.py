@@ -46,7 +46,13 @@ from pinnet.registration.pipeline import (
     refine,
     register,
 )
-from pinnet.registration.cascade import CascadeResult, Stage, correlative_stage, descriptor_stage, register_cascade
+from pinnet.registration.cascade import (
+    CascadeResult,
+    Stage,
+    correlative_stage,
+    descriptor_stage,
+    register_cascade,
+)
 from pinnet.registration.correlative import CorrelativeConfig, correlative_register
 from pinnet.registration.results import RegistrationResult
 from pinnet.registration.robust import RobustConfig, RobustFit, RobustMethod, clique_fit, ransac, robust_fit
@@ -55,11 +61,12 @@ from pinnet.registration.upright import UprightConfig
 from pinnet.registration.verification import Verdict, VerificationConfig, threshold_checks, verify
 
 __all__ = [
-    "CascadeResult", "CoarseAlignment", "CorrelativeConfig", "DEFAULT_CALIBRATION", "DEFAULT_S", "GicpConfig", "GicpResult",
-    "InformationCalibration", "MATCH_MODES", "MatchMode", "Matches", "PreparedCloud", "REAL_SENSOR_CALIBRATION",
-    "RegistrationConfig", "RegistrationResult", "RobustConfig", "RobustFit", "RobustMethod", "Stage",
-    "UprightConfig", "Verdict", "VerificationConfig", "clique_fit", "coarse_align", "coarse_from_matches",
-    "correlative_register", "correlative_stage", "descriptor_distances", "descriptor_stage", "gicp_refine", "inlier_ratio", "inter_scan_distance", "kabsch", "kabsch_batch",
+    "CascadeResult", "CoarseAlignment", "CorrelativeConfig", "DEFAULT_CALIBRATION", "DEFAULT_S", "GicpConfig",
+    "GicpResult", "InformationCalibration", "MATCH_MODES", "MatchMode", "Matches", "PreparedCloud",
+    "REAL_SENSOR_CALIBRATION", "RegistrationConfig", "RegistrationResult", "RobustConfig", "RobustFit",
+    "RobustMethod", "Stage", "UprightConfig", "Verdict", "VerificationConfig", "clique_fit", "coarse_align",
+    "coarse_from_matches", "correlative_register", "correlative_stage", "descriptor_distances",
+    "descriptor_stage", "gicp_refine", "inlier_ratio", "inter_scan_distance", "kabsch", "kabsch_batch",
     "kabsch_covariance", "mahalanobis_sq", "match_descriptors", "prepare_cloud", "ransac", "refine", "register",
     "register_cascade", "robust_fit", "se3_exp", "se3_log", "threshold_checks", "verify",
 ]

@@ -109,13 +109,16 @@ def register_cascade(stages: Sequence[Stage], inlier_radius: float = Registratio
         tried.append(stage.name)
         if verdict.accepted:
             return CascadeResult(result, verdict, stage.name, tuple(tried))
-        if agreement is not None and verdict.gicp_error_ok and result.inlier_ratio >= agreement.min_inlier_ratio:
+        # a stage that could not fit (coarse_ok False) refines a pose it did not find: no evidence
+        credible = verdict.gicp_error_ok and result.coarse_ok
+        if agreement is not None and credible and result.inlier_ratio >= agreement.min_inlier_ratio:
             partner = next((name for name, other in earlier
                             if same_pose(other.T, result.T, inlier_radius, agreement.degrees)), None)
             if partner is not None:
                 return CascadeResult(result, replace(verdict, accepted=True, agreed_with=partner), stage.name,
                                      tuple(tried))
-        earlier.append((stage.name, result))
+        if credible:
+            earlier.append((stage.name, result))
         if best is None or better_of(best.result, result, inlier_radius) is result:
             best = CascadeResult(result, verdict, stage.name, ())
     assert best is not None

@@ -13,7 +13,7 @@ leaves the most source structure on the target is kept.
 Why: on sparse 16-beam pairs far apart both describers' correspondences can all be wrong
 (docs/BENCHMARKS.md, "Registration cascade"), while the scans' layout from above still agrees.
 It assumes upright sensors (ground robots; roll and pitch are left to GICP), as the upright
-hypothesis does, and a scene with vertical structure. It costs ~0.2-0.3 s per pair on one
+hypothesis does, and a scene with vertical structure. It costs ~0.2-0.4 s per pair on one
 core, so the cascade tries it last (``cascade.py``).
 """
 
