@@ -87,7 +87,8 @@ class AgreementConfig:
     # candidates; VLP-16 160-174, 390) two stages agreed on a wrong pose 16 times, at ratios
     # up to 0.349 (VLP-16; 0.197 HDL-64): the threshold is just above that, 0.36 -- which is
     # also PinNet's own ``min_inlier_ratio``. Loops kept there: 314 / 328 (270 without agreement);
-    # on held-out worlds 245-249 it let 3 wrong VLP-16 poses through, hence off by default.
+    # on held-out worlds 245-249 it let 3 wrong VLP-16 poses through, hence off by default (these
+    # figures predate leaving out stages that could not fit, coarse_ok False).
     min_inlier_ratio: float = 0.36
     degrees: float = 1.0             # "the same pose": within this rotation ...
     # ... and within the stages' RegistrationConfig.inlier_radius (0.5 m) of translation
