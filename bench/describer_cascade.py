@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import os
+from dataclasses import replace
 import sys
 import time
 from pathlib import Path
@@ -43,6 +44,7 @@ from pinnet.registration import (  # noqa: E402
     RegistrationConfig,
     Stage,
     VerificationConfig,
+    inlier_ratio,
     inter_scan_distance,
     prepare_cloud,
     register,
@@ -58,11 +60,14 @@ from pinnet.registration.verification import CORRELATIVE  # noqa: E402
 from pinnet.training.splits import parse_seeds  # noqa: E402
 
 CASCADE = ("pinnet", "fpfh", CORRELATIVE)   # register-pairs' default
-ORDERS = {"PinNet": (("pinnet",), None), "FPFH": (("fpfh",), None), "correlative search": ((CORRELATIVE,), None),
-          "PinNet, then FPFH": (("pinnet", "fpfh"), None), "FPFH, then PinNet": (("fpfh", "pinnet"), None),
-          "PinNet, then correlative": (("pinnet", CORRELATIVE), None),
-          "PinNet, then FPFH, then correlative (default)": (CASCADE, None),
-          "the default, with agreement (opt-in)": (CASCADE, AgreementConfig())}
+# label: (stages in order, agreement, the free-space rule of the tuned thresholds on)
+ORDERS = {"PinNet": (("pinnet",), None, True), "FPFH": (("fpfh",), None, True),
+          "correlative search": ((CORRELATIVE,), None, True),
+          "PinNet, then FPFH": (("pinnet", "fpfh"), None, True), "FPFH, then PinNet": (("fpfh", "pinnet"), None, True),
+          "PinNet, then correlative": (("pinnet", CORRELATIVE), None, True),
+          "PinNet, then FPFH, then correlative (default)": (CASCADE, None, True),
+          "the default without the free-space rule": (CASCADE, None, False),
+          "the default without the free-space rule, with agreement (opt-in)": (CASCADE, AgreementConfig(), False)}
 
 
 def world_candidates(seed: int, args, rng: np.random.Generator) -> tuple[dict, list]:  # noqa: ANN001
@@ -107,6 +112,7 @@ def main() -> None:
     ratios: dict[str, list] = {}           # stage -> [(kind, pose right, inlier ratio)]
     records: list[dict] = []               # per candidate, every stage's registration (--records)
     kinds: list[str] = []
+    overlaps: list[float] = []             # per candidate, structure inlier ratio at the true pose
     for seed in seeds:
         scans, jobs = world_candidates(seed, args, rng)
         keys = list(scans)
@@ -143,21 +149,27 @@ def main() -> None:
                     done[name] = (r, time.perf_counter() - t)
                 return done[name][0]
 
-            for label, (order, agreement) in ORDERS.items():
-                stages = [Stage(n, lambda n=n: made(n), verification[n]) for n in order]
+            for label, (order, agreement, free_space) in ORDERS.items():
+                stages = [Stage(n, lambda n=n: made(n), verification[n] if free_space
+                                else replace(verification[n], free_space=None)) for n in order]
                 c = register_cascade(stages, cfg.inlier_radius, agreement)
                 seconds = sum(done[n][1] + (0.0 if n == CORRELATIVE else desc_s[n, a] + desc_s[n, b])
                               for n in c.tried)
                 re, te = registration_errors(c.result.T[None], T_gt[None])
                 rows[label].append((bool(re[0] < 5.0 and te[0] < 2.0), c.verdict.accepted, len(c.tried), seconds,
                                     float(te[0]), float(re[0])))
-            record = dict(seed=seed, kind=kind, T_gt=T_gt, stages={})
+            # how much of the source's structure the target shows at the true pose: a "wrong"
+            # candidate (> 30 m apart) with real overlap can be registered, and accepted, correctly
+            overlap = inlier_ratio(clouds[a], clouds[b], T_gt, cfg.inlier_radius)
+            overlaps.append(overlap)
+            record = dict(seed=seed, kind=kind, T_gt=T_gt, true_overlap=overlap, stages={})
             for n, (r, _) in done.items():   # what each stage's inlier ratio says, for its threshold
                 re, te = registration_errors(r.T[None], T_gt[None])
                 ratios.setdefault(n, []).append((kind, bool(re[0] < 5.0 and te[0] < 2.0), r.inlier_ratio))
                 v = verify(r, verification[n])
                 record["stages"][n] = dict(T=r.T, inlier_ratio=r.inlier_ratio, accepted=v.accepted,
-                                           gicp_error_ok=v.gicp_error_ok, count=r.num_correspondence_inliers)
+                                           gicp_error_ok=v.gicp_error_ok, count=r.num_correspondence_inliers,
+                                           coarse_ok=r.coarse_ok, gicp_error=r.gicp_error, free_space=r.free_space)
             records.append(record)
             bar.update()
         bar.close()
@@ -167,17 +179,27 @@ def main() -> None:
           + (", every scan turned by a random yaw" if args.random_yaw else "")
           + f", worlds {args.seeds} ({loop.sum()} loop pairs, {wrong.sum()} wrong candidates of which {hard.sum()} hard)\n")
     print("| method | loop recall | mean TE [m] / RE [deg] | loops accepted | wrong rejected | hard rejected "
-          "| accepted with a wrong pose | loops that reached a 2nd describer | time per loop candidate [ms] |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "| wrong accepted at their true pose | accepted with a wrong pose | loops that reached a 2nd describer "
+          "| time per loop candidate [ms] |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    true_overlap = np.array(overlaps)
+    harmless = {}
     for label, r in rows.items():
         ok, acc, reached, sec, te, re = (np.array(x) for x in zip(*r))
         good = ok & loop
+        harmless[label] = acc & ok & wrong
         print(f"| {label} | {good.sum() / loop.sum():.1%} ({good.sum()}/{loop.sum()}) "
               f"| {te[good].mean():.3f} / {re[good].mean():.3f} "
               f"| {acc[loop].mean():.1%} ({acc[loop].sum()}/{loop.sum()}) "
               f"| {1 - acc[wrong].mean():.1%} ({(~acc[wrong]).sum()}/{wrong.sum()}) "
-              f"| {1 - acc[hard].mean():.1%} | {(acc & ~ok).sum()} | {(reached[loop] > 1).sum()} "
-              f"| {1e3 * np.median(sec[loop]):.0f} |", flush=True)
+              f"| {1 - acc[hard].mean():.1%} | {harmless[label].sum()} | {(acc & ~ok).sum()} "
+              f"| {(reached[loop] > 1).sum()} | {1e3 * np.median(sec[loop]):.0f} |", flush=True)
+    default = harmless["PinNet, then FPFH, then correlative (default)"]
+    if default.any():
+        print(f"\nWrong candidates (> 30 m apart) the default accepted at their true pose share structure: at the "
+              f"true pose {np.median(true_overlap[default]):.2f} of the source's structure lies on the target "
+              f"(median; min {true_overlap[default].min():.2f}), against {np.median(true_overlap[wrong & ~default]):.2f} "
+              f"for the other wrong candidates.")
     print("\nStructure inlier ratio of each stage's own registrations (what its threshold is chosen on):\n")
     print("| stage | highest of a wrong pose | lowest of a right loop pose | right loop poses above the highest wrong one |")
     print("|---|---|---|---|")

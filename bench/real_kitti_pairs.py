@@ -110,6 +110,7 @@ def main() -> None:
                 A = random_offset(rng)
                 src = moved(scans[i], A)
                 desc, cloud = local.describe(src), prepare_cloud(src, cfg.gicp.voxel)
+                cloud.origin = A[:3, 3]   # the sensor moved with the scan (free-space check)
                 T_true = T_ji @ np.linalg.inv(A)
                 m = match_descriptors(desc.descriptors, tgt.descriptors, 256, "topk")
                 T_plain = kabsch(desc.keypoints[m.source_idx].astype(np.float64),

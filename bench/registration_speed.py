@@ -63,6 +63,7 @@ from pinnet.registration import (  # noqa: E402
     RobustConfig,
     VerificationConfig,
     coarse_align,
+    free_space_violation,
     gicp_refine,
     inlier_ratio,
     match_descriptors,
@@ -129,6 +130,7 @@ def time_steps(src_desc, tgt_desc, src_cloud, tgt_cloud, cfg: RegistrationConfig
         "robust SVD": median_ms(lambda: robust_fit(P, Q, cfg.robust), reps),
         "GICP": median_ms(lambda: gicp_refine(src_cloud, tgt_cloud, c.T, cfg.gicp), reps),
         "inlier ratio": median_ms(lambda: inlier_ratio(src_cloud, tgt_cloud, g.T, cfg.inlier_radius), reps),
+        "free space": median_ms(lambda: free_space_violation(src_cloud, tgt_cloud, g.T), reps),
         "register (all)": median_ms(lambda: refine(coarse_align(src_desc, tgt_desc, cfg), src_cloud, tgt_cloud, cfg),
                                     reps),
         "source points": len(src_cloud),
@@ -153,7 +155,7 @@ def section_speed(real, sim_pairs, describer, cfg, reps: int, sensor: str) -> No
         "FPFH describe": median_ms(lambda: describer.describe(p.source), max(2, reps // 3)),
         "prepare_cloud": median_ms(lambda: prepare_cloud(p.source, cfg.gicp.voxel), max(2, reps // 3)),
     }
-    keys = ["matching", "robust SVD", "GICP", "inlier ratio", "register (all)"]
+    keys = ["matching", "robust SVD", "GICP", "inlier ratio", "free space", "register (all)"]
     print("| data | voxels (source) | " + " | ".join(keys) + " | SVD + GICP |")
     print("|---|---|" + "---|" * (len(keys) + 1))
     for name, r in rows:
@@ -172,11 +174,13 @@ def section_real_trials(real, describer, cfg, trials: int) -> None:
         A = random_offset(rng)
         s = moved(src, A)
         t = time.perf_counter()
-        r = register(describer.describe(s), tgt_desc, prepare_cloud(s, cfg.gicp.voxel), tgt_cloud, cfg)
+        cloud = prepare_cloud(s, cfg.gicp.voxel)
+        cloud.origin = A[:3, 3]   # the sensor moved with the scan (free-space check)
+        r = register(describer.describe(s), tgt_desc, cloud, tgt_cloud, cfg)
         ts.append(time.perf_counter() - t)
         re, te = registration_errors(r.T, T_ref @ np.linalg.inv(A))
         res.append((re[0], te[0]))
-        acc.append(verify(r).accepted)
+        acc.append(verify(r, VerificationConfig.for_describer("fpfh")).accepted)
     re, te = np.array(res).T
     ok = (te <= 0.10) & (re <= 1.0)
     print(f"\n## 2. Real pair, random yaw 0-360 deg + shift <= 5 m, {trials} trials\n")

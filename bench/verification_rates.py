@@ -139,7 +139,8 @@ def main() -> None:
     from pinnet.batch.describers import make_describer
 
     describer = make_describer(args.describer, args.weights, args.threads)
-    verification = VerificationConfig.for_describer(args.describer)
+    # the records hold no scans, so the free-space rule cannot be applied: the tuned thresholds without it
+    verification = replace(VerificationConfig.for_describer(args.describer), free_space=None)
     records = args.records
     if records is not None and records.suffix != ".npz":
         records = Path(f"{records}.npz")   # the name numpy writes anyway
@@ -156,7 +157,7 @@ def main() -> None:
     path = ", through register (upright hypothesis)" if args.whole_register else ""
     print(f"\n## Verification, {args.describer}{path}, {args.sensor}, loops <= {args.radius:g} m, worlds {args.seeds} "
           f"({seconds:.0f} s)\n\nthresholds {verification}\n")
-    rows = [("shipped", r)]
+    rows = [("shipped, without the free-space rule", r)]
     if verification.overlap_inlier_ratio is not None:   # what the overlap rule adds, from the same records
         rows.append(("without the overlap rule", report(R, replace(verification, overlap_inlier_ratio=None), chi)))
     print("| thresholds | loop pairs | kept | wrong candidates | rejected | hard ones rejected "

@@ -130,7 +130,10 @@ class LoopConfig:
         the verification thresholds tuned for that describer unless ``overrides`` give some."""
         if describer not in DESCRIBER_DIMS:
             raise ValueError(f"unknown describer {describer!r}; choose one of {sorted(DESCRIBER_DIMS)}")
-        verification = overrides.get("verification") or VerificationConfig.for_describer(describer)
+        # Without the free-space rule of the tuned thresholds, as detect-loops' engine: it is not
+        # measured on fleets yet (and a keyframe's dense scan must be in its sensor's frame for it).
+        verification = overrides.get("verification") or replace(VerificationConfig.for_describer(describer),
+                                                                 free_space=None)
         overrides["verification"] = verification
         overrides.setdefault("min_candidate_inliers", verification.min_correspondence_inliers)  # type: ignore[attr-defined]
         return cls(dim=int(dim or DESCRIBER_DIMS[describer]), **overrides)  # type: ignore[arg-type]

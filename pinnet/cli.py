@@ -326,9 +326,10 @@ def register_pairs(
                                       "rejects: describers (pinnet, fpfh) and 'correlative' (a search over yaw "
                                       "and translation needing no correspondences), comma-separated, or 'none'. "
                                       "The first pose its own stage's checks accept is kept; the correlative "
-                                      "search never verifies a pair on its own overlap, so it gives a pair no "
-                                      "describer verifies a likelier T but leaves it \"accepted\": false (and "
-                                      "costs ~0.3 s for each such pair). The --describer is left out of the "
+                                      "search never verifies a pair (the overlap it would be judged by is what it "
+                                      "maximises), so it gives a pair no describer verifies a likelier T but "
+                                      "leaves it \"accepted\": false (~0.3 s for each such pair). The --describer "
+                                      "is left out of the "
                                       "list. Not with --no-gicp (the checks come after GICP); the default is "
                                       "then dropped."),
     weights: Path | None = typer.Option(None, "--weights", help=_WEIGHTS_HELP),

@@ -3,6 +3,7 @@ planted revisit, with and without GICP; bad pair lists fail before any work."""
 
 from __future__ import annotations
 
+import importlib
 import json
 
 import numpy as np
@@ -12,7 +13,7 @@ from typer.testing import CliRunner
 from pinnet.cli import app
 from pinnet.evaluation import read_pair_results, registration_errors
 
-FIELDS = {"source", "target", "T", "inlier_ratio", "gicp_error", "accepted", "describer", "time_ms"}
+FIELDS = {"source", "target", "T", "inlier_ratio", "gicp_error", "free_space", "accepted", "describer", "time_ms"}
 
 
 def _run(seq, pairs, out, *extra):
@@ -39,6 +40,8 @@ def test_T_is_close_to_ground_truth(revisit_sequence, pair_file, tmp_path, gicp)
     for d in lines:
         assert set(d) == FIELDS
         assert (d["gicp_error"] is None) == (not gicp)
+        # right poses of scans in their sensors' frames break (almost) no free space; no GICP, not measured
+        assert d["free_space"] is None if not gicp else 0.0 <= d["free_space"] <= 0.15, d
         assert 0.0 <= d["inlier_ratio"] <= 1.0 and d["time_ms"] > 0
     P = revisit_sequence.poses
     for r in read_pair_results(out):
@@ -137,7 +140,7 @@ def test_a_fallback_that_cannot_work_is_refused_before_any_work(revisit_sequence
 def test_time_ms_leaves_out_the_fallback_describers_descriptions(revisit_sequence, pair_file, tmp_path, monkeypatch):
     import time
 
-    from pinnet.batch import register_pairs as module
+    module = importlib.import_module("pinnet.batch.register_pairs")   # the module, not the lazy-exported function
     from pinnet.batch.register_pairs import register_pairs
     from pinnet.registration import VerificationConfig
 
@@ -162,7 +165,7 @@ def test_time_ms_leaves_out_the_fallback_describers_descriptions(revisit_sequenc
                                    ["--no-gicp"]])                                              # default dropped
 def test_the_cli_fallback_list_is_parsed_and_the_describer_left_out(revisit_sequence, pair_file, tmp_path, extra,
                                                                      monkeypatch):
-    from pinnet.batch import register_pairs as module
+    module = importlib.import_module("pinnet.batch.register_pairs")   # the module, not the lazy-exported function
 
     seen = []
     real = module.register_pairs

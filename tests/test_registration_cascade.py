@@ -4,6 +4,8 @@ stages; with nothing verified the better rejected registration comes back."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -35,7 +37,9 @@ def turned_pair(fpfh_real_pair):
     moved[:, :3] = src[:, :3] @ A[:3, :3].T + A[:3, 3]
     desc = describer.describe(moved)
     decoy = _shuffled(desc, 6)
-    return desc, decoy, tgt_desc, prepare_cloud(moved), tgt_cloud, T_ref @ np.linalg.inv(A)
+    cloud = prepare_cloud(moved)
+    cloud.origin = A[:3, 3]   # the sensor moved with the scan (free space is traced from it)
+    return desc, decoy, tgt_desc, cloud, tgt_cloud, T_ref @ np.linalg.inv(A)
 
 
 def _shuffled(desc: Description, seed: int) -> Description:
@@ -78,7 +82,7 @@ def test_a_verified_pair_never_reaches_the_later_describers(turned_pair):
 
 def test_with_no_describer_verified_the_better_rejected_registration_is_returned(turned_pair):
     desc, decoy, tgt_desc, cloud, tgt_cloud, _ = turned_pair
-    other = _shuffled(desc, 7)
+    other = _shuffled(desc, 8)   # (seed 7's decoy lands on the right pose: next test)
     clouds = (cloud, tgt_cloud)
     got = register_cascade([_stage("decoy", decoy, tgt_desc, clouds), _stage("other decoy", other, tgt_desc, clouds)])
     assert not got.verdict.accepted and got.tried == ("decoy", "other decoy")
@@ -86,6 +90,16 @@ def test_with_no_describer_verified_the_better_rejected_registration_is_returned
     expected = better_of(first, second, RegistrationConfig().inlier_radius)
     assert got.describer == ("decoy" if expected is first else "other decoy")
     np.testing.assert_allclose(got.result.T, expected.T, atol=1e-9)
+
+
+def test_a_right_pose_from_too_few_consistent_matches_is_accepted_by_free_space(turned_pair):
+    desc, _, tgt_desc, cloud, tgt_cloud, T_true = turned_pair
+    lucky = register(_shuffled(desc, 7), tgt_desc, cloud, tgt_cloud)   # a decoy GICP took to the right pose
+    re, te = registration_errors(lucky.T, T_true)
+    assert te[0] < 0.10 and re[0] < 1.0 and not lucky.coarse_ok   # ... from a coarse step that could not fit
+    v = verify(lucky, FPFH_CHECKS)
+    assert v.accepted and v.by_free_space
+    assert not verify(lucky, replace(FPFH_CHECKS, free_space=None)).accepted
 
 
 def test_a_pair_no_describer_can_register_gets_the_correlative_pose_unverified(turned_pair):

@@ -18,7 +18,9 @@ def test_the_real_pair_turned_by_any_yaw_is_registered_without_correspondences(f
     A = random_yaw_offset(np.random.default_rng(seed))
     moved = src.copy()
     moved[:, :3] = src[:, :3] @ A[:3, :3].T + A[:3, 3]
-    r = correlative_register(prepare_cloud(moved), tgt_cloud)
+    cloud = prepare_cloud(moved)
+    cloud.origin = A[:3, 3]   # the sensor moved with the scan
+    r = correlative_register(cloud, tgt_cloud)
     re, te = registration_errors(r.T, T_ref @ np.linalg.inv(A))
     assert te[0] < 0.10 and re[0] < 1.0, (re, te)
     assert r.num_correspondences == 0 and r.num_correspondence_inliers == 0 and np.isnan(r.descriptor_distance)

@@ -10,7 +10,7 @@ import pytest
 
 from conftest import random_yaw_offset as random_offset
 from pinnet.evaluation import registration_errors
-from pinnet.registration import prepare_cloud, register, verify
+from pinnet.registration import VerificationConfig, prepare_cloud, register, verify
 
 
 @pytest.fixture(scope="module")
@@ -24,10 +24,13 @@ def test_real_pair_with_random_yaw_and_shift_registers_within_10cm_1deg(pair, tr
     A = random_offset(np.random.default_rng(100 + trial))
     moved = src.copy()
     moved[:, :3] = src[:, :3] @ A[:3, :3].T + A[:3, 3]
-    r = register(describer.describe(moved), tgt_desc, prepare_cloud(moved), tgt_cloud)
+    cloud = prepare_cloud(moved)
+    cloud.origin = A[:3, 3]   # the sensor moved with the scan (free space is traced from it)
+    r = register(describer.describe(moved), tgt_desc, cloud, tgt_cloud)
     re, te = registration_errors(r.T, T_ref @ np.linalg.inv(A))
     assert te[0] < 0.10 and re[0] < 1.0, (np.degrees(np.arctan2(A[1, 0], A[0, 0])), re, te)
-    assert verify(r).accepted
+    v = verify(r, VerificationConfig.for_describer("fpfh"))   # the tuned thresholds, free-space rule included
+    assert v.accepted and v.free_space_ok, (r.free_space, v)
 
 
 def test_a_second_robust_step_keeps_whichever_refined_pose_overlaps_more(pair):
@@ -41,6 +44,7 @@ def test_a_second_robust_step_keeps_whichever_refined_pose_overlaps_more(pair):
     moved = src.copy()
     moved[:, :3] = src[:, :3] @ A[:3, :3].T + A[:3, 3]
     desc, cloud = describer.describe(moved), prepare_cloud(moved)
+    cloud.origin = A[:3, 3]
     T_true = T_ref @ np.linalg.inv(A)
     # a first robust step that cannot work (a 0.1 mm consistency bound), the default as second
     plain = RegistrationConfig(robust=RobustConfig(inlier_threshold=1e-4), upright=None)

@@ -4,8 +4,6 @@ consistency clique could not pin the pair down."""
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 
@@ -89,7 +87,9 @@ def decoyed_pair(fpfh_real_pair):
     target = Description(np.concatenate([tgt_desc.keypoints, decoys]),
                          np.concatenate([tgt_desc.descriptors, desc.descriptors]),
                          np.concatenate([tgt_desc.scores, desc.scores]))
-    return desc, prepare_cloud(moved), target, tgt_cloud, T_ref @ np.linalg.inv(A)
+    cloud = prepare_cloud(moved)
+    cloud.origin = A[:3, 3]   # the sensor moved with the scan
+    return desc, cloud, target, tgt_cloud, T_ref @ np.linalg.inv(A)
 
 
 def test_a_pair_whose_mutual_matches_are_all_decoys_is_registered_through_the_upright_hypothesis(decoyed_pair):

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from collections.abc import Callable, Collection
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -98,7 +98,7 @@ class EngineConfig:
     # candidates are other places whose clique stays small, so it would run for nearly all of
     # them (~0.1-0.3 s each), and on validation pairs it changed no verification verdict.
     registration: RegistrationConfig = field(default_factory=lambda: RegistrationConfig(upright=None))
-    verification: VerificationConfig | None = None   # None: VerificationConfig.for_describer(describer)
+    verification: VerificationConfig | None = None   # None: for_describer(describer), free-space rule off
     cloud_cache: int = 16           # prepared clouds kept (LRU) for repeated matches
     query_threads: int | None = 1   # torch / faiss threads inside a query (small kernels)
 
@@ -158,7 +158,11 @@ class LoopEngine:
     def __init__(self, dim: int, max_keypoints: int, config: EngineConfig = EngineConfig(),
                  describer: str = "fpfh") -> None:
         self.config = config
-        self.verification = config.verification or VerificationConfig.for_describer(describer)
+        # The describer's tuned thresholds without their free-space rule, until it is measured on
+        # place recognition: it was chosen on registration candidates (one per pair), and a
+        # sequence asks it of every frame's few best candidates (register-pairs applies it).
+        self.verification = config.verification or replace(VerificationConfig.for_describer(describer),
+                                                           free_space=None)
         self.database = DescriptorDatabase(dim, database_config(max_keypoints, config))
         self._clouds: OrderedDict[int, PreparedCloud] = OrderedDict()
 

@@ -3,7 +3,7 @@ registration (:func:`pinnet.registration.register`, with the upright hypothesis 
 detect-loops' engine leaves off) and write one JSON line per pair (DESIGN.md "Contracts"):
 
     {"source": i, "target": j, "T": [16], "inlier_ratio": r, "gicp_error": chi2 | null,
-     "accepted": bool, "describer": name, "time_ms": t}
+     "free_space": v | null, "accepted": bool, "describer": name, "time_ms": t}
 
 * ``T`` maps source points into the target frame (target-from-source): descriptor
   correspondences (mutual matches) -> consistency clique -> SVD -> GICP on the dense clouds,
@@ -20,8 +20,11 @@ detect-loops' engine leaves off) and write one JSON line per pair (DESIGN.md "Co
   apart both can fail while the scans' layout from above still agrees (docs/BENCHMARKS.md,
   "Registration cascade").
 * ``inlier_ratio``: fraction of the source's structure voxels with a target voxel within
-  0.5 m after ``T``; ``gicp_error``: chi^2 of the GICP correction; ``accepted``:
-  :func:`pinnet.registration.verify`.
+  0.5 m after ``T``; ``gicp_error``: chi^2 of the GICP correction; ``free_space``: the
+  fraction of structure ``T`` puts where the other scan's beams passed through
+  (``pinnet.registration.visibility``; scans in their sensors' frames); ``accepted``:
+  :func:`pinnet.registration.verify` -- the describer's thresholds, or free space consistent
+  with enough overlap (``FreeSpaceRule``), and never a pose that contradicts free space.
 * ``gicp=False`` (``--no-gicp``): ``T`` is the SVD (+ clique) pose (no upright hypothesis:
   choosing between hypotheses needs GICP); the inlier ratio is
   measured at that pose, ``gicp_error`` is null, and ``accepted`` applies the inlier-ratio and
@@ -167,6 +170,7 @@ def register_pairs(sequence: str | PathLike[str], pairs: str | PathLike[str], ou
                                                            src.cloud, tgt.cloud, reg_cfg))
                     c = register_cascade(stages, reg_cfg.inlier_radius)
                     T, ratio, chi2, ok = c.result.T, c.result.inlier_ratio, c.result.gicp_error, c.verdict.accepted
+                    free_space = c.result.free_space
                     used = c.describer
                 else:
                     coarse = coarse_align(src.description, tgt.description, reg_cfg)
@@ -174,7 +178,7 @@ def register_pairs(sequence: str | PathLike[str], pairs: str | PathLike[str], ou
                     ratio = inlier_ratio(src.cloud, tgt.cloud, T, reg_cfg.inlier_radius, True,
                                          reg_cfg.gicp.num_threads)
                     v = verification
-                    chi2 = None
+                    chi2 = free_space = None
                     # the count always applies: the overlap rule is about ratios after GICP
                     ok = bool(ratio >= v.min_inlier_ratio and coarse.fit.ok
                               and coarse.fit.num_inliers >= v.min_correspondence_inliers)
@@ -183,7 +187,7 @@ def register_pairs(sequence: str | PathLike[str], pairs: str | PathLike[str], ou
                 accepted += int(ok)
                 writer.write({"source": i, "target": j, "T": transform_list(T),
                               "inlier_ratio": finite_or_none(ratio), "gicp_error": finite_or_none(chi2),
-                              "accepted": bool(ok), "describer": used, "time_ms": round(ms, 3)})
+                              "free_space": finite_or_none(free_space), "accepted": bool(ok), "describer": used, "time_ms": round(ms, 3)})
                 for f in {i, j}:
                     if last_use[f] == k:
                         frames.pop(f, None)

@@ -13,7 +13,9 @@ Pipeline, one module per step:
                       and small-gicp refinement;
 * ``information``  -- calibrated uncertainty of the SVD and GICP poses;
 * ``pipeline``     -- ``register``: all of the above -> ``RegistrationResult``;
-* ``verification`` -- accept/reject on inlier ratio and the GICP error (chi^2);
+* ``verification`` -- accept/reject on inlier ratio, the GICP error (chi^2) and free space;
+* ``visibility``   -- free-space consistency: how much structure a pose puts where the other
+                      scan's beams passed through;
 * ``correlative``  -- a bird's-eye-view search over yaw and translation that needs no
                       correspondences;
 * ``cascade``      -- ``register_cascade``: later stages (another describer, the correlative
@@ -58,15 +60,17 @@ from pinnet.registration.results import RegistrationResult
 from pinnet.registration.robust import RobustConfig, RobustFit, RobustMethod, clique_fit, ransac, robust_fit
 from pinnet.registration.se3 import mahalanobis_sq, se3_exp, se3_log
 from pinnet.registration.upright import UprightConfig
-from pinnet.registration.verification import Verdict, VerificationConfig, threshold_checks, verify
+from pinnet.registration.verification import FreeSpaceRule, Verdict, VerificationConfig, threshold_checks, verify
+from pinnet.registration.visibility import FreeSpaceConfig, free_space_violation
 
 __all__ = [
-    "CascadeResult", "CoarseAlignment", "CorrelativeConfig", "DEFAULT_CALIBRATION", "DEFAULT_S", "GicpConfig",
+    "CascadeResult", "CoarseAlignment", "CorrelativeConfig", "DEFAULT_CALIBRATION", "DEFAULT_S", "FreeSpaceConfig",
+    "FreeSpaceRule", "GicpConfig",
     "GicpResult", "InformationCalibration", "MATCH_MODES", "MatchMode", "Matches", "PreparedCloud",
     "REAL_SENSOR_CALIBRATION", "RegistrationConfig", "RegistrationResult", "RobustConfig", "RobustFit",
     "RobustMethod", "Stage", "UprightConfig", "Verdict", "VerificationConfig", "clique_fit", "coarse_align",
     "coarse_from_matches", "correlative_register", "correlative_stage", "descriptor_distances",
-    "descriptor_stage", "gicp_refine", "inlier_ratio", "inter_scan_distance", "kabsch", "kabsch_batch",
+    "descriptor_stage", "free_space_violation", "gicp_refine", "inlier_ratio", "inter_scan_distance", "kabsch", "kabsch_batch",
     "kabsch_covariance", "mahalanobis_sq", "match_descriptors", "prepare_cloud", "ransac", "refine", "register",
     "register_cascade", "robust_fit", "se3_exp", "se3_log", "threshold_checks", "verify",
 ]

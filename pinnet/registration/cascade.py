@@ -12,7 +12,9 @@ the next one on the same prepared clouds, and so on:
   by the thresholds chosen for it);
 * the correlative search's own overlap never verifies it: the search maximises overlap over
   every yaw and shift, so in repetitive or corridor-like scenes a wrong pose can overlap as
-  much as a right one. Its pose is what a pair gets when no stage verifies one (below);
+  much as a right one -- and not by the free-space rule either (``verification.FREE_SPACE``:
+  its wrong poses are the aliases most like the right one, free space included). Its pose is
+  what a pair gets when no stage verifies one (below);
 * optionally (``agreement``, off by default), a rejected registration that lands on the same
   pose as an earlier stage's is accepted. Off because agreement is not independence: GICP
   carries two coarse poses into the same wrong basin often enough that on held-out sparse
@@ -110,8 +112,9 @@ def register_cascade(stages: Sequence[Stage], inlier_radius: float = Registratio
         tried.append(stage.name)
         if verdict.accepted:
             return CascadeResult(result, verdict, stage.name, tuple(tried))
-        # a stage that could not fit (coarse_ok False) refines a pose it did not find: no evidence
-        credible = verdict.gicp_error_ok and result.coarse_ok
+        # a stage that could not fit (coarse_ok False) refines a pose it did not find: no evidence;
+        # a pose that contradicts free space is not made acceptable by another stage finding it
+        credible = verdict.gicp_error_ok and result.coarse_ok and verdict.free_space_ok
         if agreement is not None and credible and result.inlier_ratio >= agreement.min_inlier_ratio:
             partner = next((name for name, other in earlier
                             if same_pose(other.T, result.T, inlier_radius, agreement.degrees)), None)

@@ -17,7 +17,7 @@ map server verifying many candidates parallelises over candidates instead.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import small_gicp
@@ -55,6 +55,9 @@ class PreparedCloud:
     tree: small_gicp.KdTree
     voxel: float
     structure: np.ndarray            # (N,) bool, voxels whose surface is not horizontal
+    # Where the sensor was, in the scan's frame: the origin for a scan as the sensor gave it;
+    # set it when a scan has been moved (visibility.py traces the beams from here).
+    origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     def __len__(self) -> int:
         return len(self.points)

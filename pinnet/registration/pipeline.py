@@ -20,6 +20,7 @@ from .results import RegistrationResult
 from .robust import RobustConfig, RobustFit, robust_fit
 from .se3 import invert, se3_log, so3_log
 from .upright import UprightConfig, upright_coarse
+from .visibility import free_space_violation
 
 
 @dataclass(frozen=True)
@@ -96,7 +97,8 @@ def refine(coarse: CoarseAlignment, source_cloud: PreparedCloud, target_cloud: P
         coarse_covariance=coarse.covariance,
         gicp_cost=g.error, descriptor_distance=coarse.matches.distance,
         num_correspondences=len(coarse.matches), num_correspondence_inliers=coarse.fit.num_inliers,
-        coarse_ok=coarse.fit.ok, converged=g.converged, num_source_points=len(source_cloud))
+        coarse_ok=coarse.fit.ok, converged=g.converged, num_source_points=len(source_cloud),
+        free_space=free_space_violation(source_cloud, target_cloud, g.T))
 
 
 def register(source: Description, target: Description, source_cloud: PreparedCloud, target_cloud: PreparedCloud,

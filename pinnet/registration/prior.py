@@ -37,6 +37,7 @@ from .pipeline import RegistrationConfig
 from .results import RegistrationResult
 from .se3 import invert, so3_log
 from .verification import Verdict, VerificationConfig
+from .visibility import free_space_violation
 
 __all__ = ["PriorCheck", "refine_from_prior", "step_between", "verify_from_prior"]
 
@@ -90,7 +91,7 @@ def refine_from_prior(source: PreparedCloud, target: PreparedCloud, T_prior: np.
         information=config.calibration.gicp_information(g), gicp_hessian=g.H,
         coarse_covariance=np.full((6, 6), np.nan), gicp_cost=g.error, descriptor_distance=float("nan"),
         num_correspondences=0, num_correspondence_inliers=0, coarse_ok=False,
-        converged=g.converged, num_source_points=len(source))
+        converged=g.converged, num_source_points=len(source), free_space=free_space_violation(source, target, g.T))
 
 
 def verify_from_prior(result: RegistrationResult, verification: VerificationConfig,

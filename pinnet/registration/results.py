@@ -33,6 +33,8 @@ class RegistrationResult:
     coarse_ok: bool                  # the robust step had enough inliers
     converged: bool                  # small-gicp's flag for the last stage
     num_source_points: int           # downsampled source voxels (denominator of inlier_ratio)
+    free_space: float = float("nan")  # structure put where the other scan's beams passed through, the
+                                     # larger of the two ways' fractions (visibility.py); NaN: not measured
 
     @property
     def covariance(self) -> np.ndarray:

@@ -166,8 +166,8 @@ def fit_calibration(R: dict[str, np.ndarray]) -> tuple[InformationCalibration, d
 
 def accepted(R: dict[str, np.ndarray], chi: np.ndarray, v: VerificationConfig, radius_index: int = 1) -> np.ndarray:
     """The verification decision of every record (``verify`` on the stored numbers)."""
-    inl, ok, coarse = threshold_checks(R["inlier_ratios"][:, radius_index], chi, R["coarse_ok"],
-                                       R["n_corr_inliers"], v)
+    inl, ok, coarse, _, _ = threshold_checks(R["inlier_ratios"][:, radius_index], chi, R["coarse_ok"],
+                                             R["n_corr_inliers"], v)   # no free space stored: the rule is not applied
     return inl & ok & coarse
 
 

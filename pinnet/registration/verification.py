@@ -1,6 +1,7 @@
 """Outlier rejection for loop-closure candidates (paper, section III-D).
 
-A registered candidate is rejected when
+A registered candidate is rejected when (the first and third checks may be passed by the
+free-space rule below instead)
 
 * the post-alignment inlier ratio (``RegistrationResult.inlier_ratio``: the fraction of the
   source's downsampled *structure* voxels -- surfaces that are not horizontal -- with a target
@@ -20,6 +21,17 @@ A registered candidate is rejected when
   opposite way, registered to within centimetres with inlier ratios of 0.4-0.8, yet kept
   only 1-9 consistent descriptor matches (descriptors are least alike across a 180 deg turn).
 
+And, when the config has a :class:`FreeSpaceRule` (ours; ``visibility.py``), on the
+registration's free-space violation -- how much structure the pose puts where the other scan's
+beams passed through -- which overlap cannot see:
+
+* a registration that violates more than ``max_violation`` is rejected whatever else it
+  passed (a wrong pose that happens to put walls on walls still puts others in the street);
+* one that violates no more than that and whose structure inlier ratio reaches the rule's own
+  ``min_inlier_ratio`` is accepted without the correspondence count or the stage's own inlier
+  ratio (the chi^2 check still applies): sparse scans far apart share too little structure for the overlap threshold chosen
+  on dense close ones, yet a right pose of them contradicts nothing.
+
 How the thresholds were chosen is in :data:`VerificationConfig`'s docstring.
 """
 
@@ -30,6 +42,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from .results import RegistrationResult
+
+
+@dataclass(frozen=True)
+class FreeSpaceRule:
+    """Acceptance by free-space consistency (module docstring); how it was chosen is in
+    :data:`FREE_SPACE`'s comment."""
+
+    max_violation: float        # reject above this violating fraction (RegistrationResult.free_space)
+    min_inlier_ratio: float     # at or below it, accept from this structure inlier ratio up
 
 
 @dataclass(frozen=True)
@@ -67,13 +88,39 @@ class VerificationConfig:
     max_gicp_error: float = 290.0
     min_correspondence_inliers: int = 8
     overlap_inlier_ratio: float | None = None   # module docstring; None: the count always applies
+    free_space: FreeSpaceRule | None = None     # module docstring; None: free space is not looked at
 
     @classmethod
     def for_describer(cls, describer: str) -> "VerificationConfig":
-        """The thresholds tuned for a describer's registrations (:data:`TUNED`); the FPFH ones
-        (the class defaults) for a describer that has none."""
-        return TUNED.get(describer, cls())
+        """The thresholds tuned for a describer's registrations (:data:`TUNED`, each with the
+        free-space rule); the FPFH ones for a describer that has none."""
+        return TUNED.get(describer, TUNED["fpfh"])
 
+
+#: The free-space rule of every describer's tuned thresholds (:data:`TUNED`; the violation does
+#: not depend on how the pose was found). Chosen on the validation records of
+#: ``bench/describer_cascade.py --records`` (worlds 150-159 + 170-174 HDL-64 <= 5 m and 160-174
+#: VLP-16 <= 20 m any yaw; 2 868 registrations by PinNet, FPFH and the correlative search, of
+#: 328 loop pairs and 628 wrong candidates), before any held-out world was scored with it:
+#:
+#: * ``max_violation = 0.15``: above the highest violation of any correctly registered loop
+#:   (0.128 VLP-16, 0.097 HDL-64; medians 0.04 and 0.02), with room for the moving objects and
+#:   glass of real scans (the real 32-beam pair at its reference pose: 0.08);
+#: * ``min_inlier_ratio = 0.31``: just above the highest structure inlier ratio of any wrongly
+#:   posed registration that passes ``max_violation`` (0.307, a correlative pose of an HDL-64
+#:   pair > 30 m apart); right loop poses go down to 0.263 (VLP-16 pairs 20 m apart).
+#:
+#: With both, 948 of the 955 correctly registered loop poses there pass and no wrong pose does.
+#:
+#: Not for the correlative search (``TUNED[CORRELATIVE]``): first it had the rule too, and on
+#: held-out worlds 250-254 (VLP-16, 170 wrong candidates) 4 of its wrong poses passed it. The
+#: validation records had said as much, unheeded: the descriptor stages' consistent (violation
+#: <= 0.15) wrong poses reached ratios 0.234 (PinNet) and 0.068 (FPFH), well below 0.31, while
+#: the correlative search's reached 0.307 -- it picks the pose of most overlap over every yaw and
+#: shift, so its wrong poses are the aliases that look most like the right one, free space
+#: included. The figures of the rule as it ships were then measured on worlds 255-259
+#: (docs/BENCHMARKS.md, "Free space").
+FREE_SPACE = FreeSpaceRule(max_violation=0.15, min_inlier_ratio=0.31)
 
 #: The correspondence-free stage of a registration cascade (``correlative.py``): it counts no
 #: correspondences, so only its inlier ratio and chi^2 can verify it.
@@ -83,7 +130,7 @@ CORRELATIVE = "correlative"
 #: for that describer's keypoints and correspondences. A describer's registrations differ (PinNet
 #: keeps a few hundred keypoints, FPFH a thousand), so one describer's thresholds do not fit another.
 TUNED: dict[str, VerificationConfig] = {
-    "fpfh": VerificationConfig(),
+    "fpfh": VerificationConfig(free_space=FREE_SPACE),
     # The shipped PinNet weights (pinnet/weights/pinnet-cpu.pt: run scale-a step 2271, scene
     # extent 20.6 m), chosen by the same three rules under the shipped covariance calibration:
     # ``python -m pinnet.registration.tuning collect --describer pinnet --seeds 100-114``, then
@@ -100,13 +147,14 @@ TUNED: dict[str, VerificationConfig] = {
     # wrong poses accepted either way (the highest inlier ratio of any wrong pose there: 0.29).
     # Retune whenever the weights change (docs/TRAINING.md, "Shipped weights").
     "pinnet": VerificationConfig(min_inlier_ratio=0.36, max_gicp_error=120.0, min_correspondence_inliers=10,
-                                 overlap_inlier_ratio=0.71),
-    # The correlative search is never accepted on its own thresholds: it maximises structure
+                                 overlap_inlier_ratio=0.71, free_space=FREE_SPACE),
+    # The correlative search is never accepted on its own overlap: it maximises structure
     # overlap over every yaw and shift, so its overlap is no evidence -- on validation worlds
     # (``bench/describer_cascade.py``) wrong candidates reached 0.389 (HDL-64) and 0.356 (VLP-16),
     # and on held-out worlds 240-244 aliased wrong poses of sparse VLP-16 scans 0.52 (6 of 170
     # accepted at the 0.45 first chosen on validation; docs/BENCHMARKS.md, "Registration
-    # cascade"). Its poses are accepted when another stage found the same one (cascade.py).
+    # cascade"). Nor by the free-space rule: first shipped with it, on held-out worlds 250-254
+    # it accepted 4 wrong VLP-16 poses of 170 wrong candidates (FREE_SPACE's comment).
     CORRELATIVE: VerificationConfig(min_inlier_ratio=float("inf"), max_gicp_error=290.0, min_correspondence_inliers=0),
 }
 
@@ -118,10 +166,14 @@ class Verdict:
     gicp_error_ok: bool
     coarse_ok: bool
     agreed_with: str | None = None   # accepted because this earlier stage found the same pose (cascade.py)
+    free_space_ok: bool = True       # the pose broke no more free space than FreeSpaceRule.max_violation
+    by_free_space: bool = False      # accepted by the free-space rule where inlier ratio or correspondences failed
 
     @property
     def reasons(self) -> tuple[str, ...]:
-        """Why the candidate was rejected (empty when accepted)."""
+        """Why the candidate was rejected (empty when accepted). With a free-space rule, a
+        registration whose inlier ratio or correspondences failed was also not consistent
+        enough with free space for the rule to accept it."""
         if self.accepted:
             return ()
         out = []
@@ -131,24 +183,42 @@ class Verdict:
             out.append("GICP error above threshold")
         if not self.coarse_ok:
             out.append("too few consistent correspondences")
+        if not self.free_space_ok:
+            out.append("pose contradicts the free space the scans saw")
         return tuple(out)
 
 
 def threshold_checks(inlier_ratio, gicp_error, coarse_ok, num_correspondence_inliers,
-           config: VerificationConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The three checks of the module docstring, elementwise over scalars or arrays (the
-    tuning scores stored records with the same function ``verify`` uses)."""
+                     config: VerificationConfig, free_space=None) -> tuple[np.ndarray, ...]:
+    """The checks of the module docstring, elementwise over scalars or arrays (the tuning
+    scores stored records with the same function ``verify`` uses): the inlier ratio, chi^2 and
+    correspondence checks as they stand, then free space -- not contradicted (``free``), and
+    consistent with enough overlap for the free-space rule to accept (``free_path``). A
+    registration is accepted when ``((inl & coarse) | free_path) & chi & free``.
+    ``free_space`` None or NaN: not measured, so neither rejected nor accepted by it."""
     ratio = np.asarray(inlier_ratio, np.float64)
     inl = ratio >= config.min_inlier_ratio
     chi = np.asarray(gicp_error, np.float64) <= config.max_gicp_error   # NaN compares False: rejected
     enough = np.asarray(num_correspondence_inliers) >= config.min_correspondence_inliers
     if config.overlap_inlier_ratio is not None:
         enough = enough | (ratio >= config.overlap_inlier_ratio)
-    return inl, chi, np.asarray(coarse_ok, bool) & enough
+    coarse = np.asarray(coarse_ok, bool) & enough
+    free = np.ones(np.broadcast(inl, coarse).shape, bool)
+    free_path = np.zeros_like(free)
+    rule = config.free_space
+    if rule is not None and free_space is not None:
+        fs = np.asarray(free_space, np.float64)
+        free = free & ~(fs > rule.max_violation)          # NaN compares False: not rejected
+        free_path = free_path | ((fs <= rule.max_violation) & (ratio >= rule.min_inlier_ratio))
+    return inl, chi, coarse, free, free_path
 
 
 def verify(result: RegistrationResult, config: VerificationConfig = VerificationConfig()) -> Verdict:
-    """Accept or reject one registration (see the module docstring)."""
-    inl, chi, coarse = (bool(x) for x in threshold_checks(result.inlier_ratio, result.gicp_error, result.coarse_ok,
-                                                result.num_correspondence_inliers, config))
-    return Verdict(inl and chi and coarse, inl, chi, coarse)
+    """Accept or reject one registration (see the module docstring). The default config is
+    FPFH's thresholds without the free-space rule; :meth:`VerificationConfig.for_describer`
+    gives the tuned ones with it."""
+    inl, chi, coarse, free, free_path = (bool(x) for x in threshold_checks(
+        result.inlier_ratio, result.gicp_error, result.coarse_ok, result.num_correspondence_inliers, config,
+        result.free_space))
+    accepted = ((inl and coarse) or free_path) and chi and free
+    return Verdict(accepted, inl, chi, coarse, free_space_ok=free, by_free_space=accepted and not (inl and coarse))

@@ -1,0 +1,161 @@
+"""Free-space consistency: a pose that puts the source's surfaces where the target's beams
+passed through is told apart from the right one (a ray-traced room, the real pair), and
+verification rejects it, or accepts a consistent pose below the stage's own thresholds."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from pinnet.registration import Stage, VerificationConfig, prepare_cloud, register_cascade, se3_exp, verify
+from pinnet.registration.cascade import AgreementConfig
+from pinnet.registration.correlative import correlative_register
+from pinnet.registration.prior import refine_from_prior
+from pinnet.registration.verification import CORRELATIVE, FreeSpaceRule, threshold_checks
+from pinnet.registration.visibility import FreeSpaceConfig, free_space_violation, violation_fraction
+
+ROOM = np.array([[-10.0, 10.0], [-5.0, 5.0], [-1.5, 2.5]])   # x, y, z limits of a box room [m]
+PILLAR = (np.array([4.0, 2.0]), 0.6)                          # centre, radius of a round pillar
+
+
+def scan_room(sensor: np.ndarray, azimuths: tuple[float, float] = (0.0, 360.0)) -> np.ndarray:
+    """A spinning 32-beam scan of the room from ``sensor``, in the sensor's frame."""
+    az = np.radians(np.arange(*azimuths, 0.5))
+    el = np.radians(np.linspace(-25.0, 15.0, 32))
+    A, E = np.meshgrid(az, el)
+    d = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.max((ROOM[None, :, :] - sensor[None, :, None]) / d[:, :, None], axis=2).min(axis=1)  # exit the box
+        c, r = PILLAR   # ray-cylinder intersection in xy, the nearer root
+        o = sensor[:2] - c
+        a, b, cc = (d[:, :2] ** 2).sum(1), 2 * (d[:, :2] @ o), o @ o - r * r
+        root = (-b - np.sqrt(b * b - 4 * a * cc)) / (2 * a)
+    hit = np.isfinite(root) & (root > 0)
+    t = np.where(hit, np.minimum(t, root), t)
+    return d * t[:, None]
+
+
+@pytest.fixture(scope="module")
+def room_pair():
+    """The room seen from two places 3 m apart, and the true target-from-source pose."""
+    at_source, at_target = np.array([3.0, 1.0, 0.0]), np.array([-2.0, -1.0, 0.0])
+    T = np.eye(4)
+    T[:3, 3] = at_source - at_target
+    return prepare_cloud(scan_room(at_source)), prepare_cloud(scan_room(at_target)), T
+
+
+def test_the_right_pose_breaks_no_free_space_and_a_shifted_or_turned_one_does(room_pair):
+    source, target, T = room_pair
+    assert free_space_violation(source, target, T) < 0.02
+    # Across the room (along it only the end walls would move in: a corridor fools this test too).
+    for wrong in (se3_exp(np.r_[0, 0, 0, 0, 2.0, 0]) @ T, se3_exp(np.r_[0, 0, np.radians(30.0), 0, 0, 0]) @ T):
+        assert free_space_violation(source, target, wrong) > 0.2
+
+
+def test_directions_the_target_never_saw_are_not_counted():
+    seen = scan_room(np.zeros(3), azimuths=(0.0, 90.0))           # the target saw one quadrant only
+    behind = scan_room(np.zeros(3), azimuths=(180.0, 270.0)) * 0.5   # surfaces in its free space -- unseen
+    fraction, counted = violation_fraction(behind, np.eye(4), seen)
+    assert counted == 0 and np.isnan(fraction)                    # nothing to say: not measured
+    fraction, counted = violation_fraction(scan_room(np.zeros(3), azimuths=(0.0, 90.0)) * 0.5, np.eye(4), seen)
+    assert counted > 1000 and fraction > 0.9                      # the same, where it looked
+
+
+def test_a_moved_scan_is_traced_from_where_its_sensor_went(room_pair):
+    source, target, T = room_pair
+    A = se3_exp(np.r_[0.0, 0.0, 1.0, 4.0, -3.0, 0.0])    # the source scan moved as a whole
+    moved = prepare_cloud(source.points @ A[:3, :3].T + A[:3, 3])
+    T_moved = T @ np.linalg.inv(A)
+    untold = free_space_violation(moved, target, T_moved)
+    moved.origin = A[:3, 3]
+    assert free_space_violation(moved, target, T_moved) < 0.02 < untold
+
+
+def test_the_real_pair_violates_less_at_its_reference_pose_than_off_it(fpfh_real_pair):
+    src, _, tgt_cloud, T_ref, _ = fpfh_real_pair
+    src_cloud = prepare_cloud(src)
+    right = free_space_violation(src_cloud, tgt_cloud, T_ref)
+    wrong = [free_space_violation(src_cloud, tgt_cloud, se3_exp(x) @ T_ref)
+             for x in (np.r_[0, 0, 0, 2.0, 0, 0], np.r_[0, 0, 0, 0, -2.0, 0], np.r_[0, 0, np.radians(20.0), 0, 0, 0],
+                       np.r_[0, 0, np.pi / 2, 0, 0, 0], np.r_[0, 0, np.pi, 0, 0, 0])]
+    assert right < 0.5 * min(wrong), (right, wrong)
+
+
+@pytest.fixture(scope="module")
+def room_registration(room_pair):
+    """A real registration of the room pair (GICP from its true pose), free space measured."""
+    source, target, T = room_pair
+    return refine_from_prior(source, target, T)
+
+
+def test_a_registration_is_measured_for_free_space(room_registration):
+    assert 0.0 <= room_registration.free_space < 0.02
+
+
+def test_a_pose_that_contradicts_free_space_is_rejected_whatever_its_overlap(room_registration):
+    rule = FreeSpaceRule(max_violation=0.15, min_inlier_ratio=0.3)
+    passing = VerificationConfig(min_inlier_ratio=0.0, max_gicp_error=float("inf"), min_correspondence_inliers=0,
+                                 free_space=rule)
+    r = replace(room_registration, inlier_ratio=0.9, gicp_error=1.0, coarse_ok=True)
+    assert verify(r, passing).accepted
+    v = verify(replace(r, free_space=0.2), passing)
+    assert not v.accepted and not v.free_space_ok and "free space" in " ".join(v.reasons)
+    assert verify(replace(r, free_space=0.2), replace(passing, free_space=None)).accepted   # rule off
+
+
+def test_a_consistent_pose_is_accepted_below_the_stages_own_thresholds(room_registration):
+    never = VerificationConfig(min_inlier_ratio=float("inf"), max_gicp_error=float("inf"),
+                               min_correspondence_inliers=10**9,
+                               free_space=FreeSpaceRule(max_violation=0.15, min_inlier_ratio=0.3))
+    r = replace(room_registration, gicp_error=1.0, coarse_ok=False, num_correspondence_inliers=0)
+    v = verify(replace(r, inlier_ratio=0.31, free_space=0.1), never)
+    assert v.accepted and v.by_free_space and v.reasons == ()
+    assert not verify(replace(r, inlier_ratio=0.29, free_space=0.1), never).accepted   # too little overlap
+    assert not verify(replace(r, inlier_ratio=0.31, free_space=0.16), never).accepted  # contradicts
+    assert not verify(replace(r, inlier_ratio=0.31, free_space=float("nan")), never).accepted   # not measured
+    assert not verify(replace(r, inlier_ratio=0.31, free_space=0.1, gicp_error=float("inf")),
+                      replace(never, max_gicp_error=290.0)).accepted   # the chi^2 gate still applies
+
+
+def test_a_registration_measures_free_space_at_the_pose_it_returns(room_pair):
+    source, target, _ = room_pair
+    r = correlative_register(source, target)   # GICP'd through pipeline.refine
+    assert np.isfinite(r.free_space) and r.free_space == free_space_violation(source, target, r.T)
+
+
+def test_a_non_finite_pose_or_too_little_seen_is_not_measured(room_pair):
+    source, target, T = room_pair
+    assert np.isnan(free_space_violation(source, target, np.full((4, 4), np.nan)))
+    few = prepare_cloud(scan_room(np.zeros(3), azimuths=(0.0, 2.0)))   # a sliver of the room
+    fraction, counted = violation_fraction(few.points, np.eye(4), target.points)
+    assert counted < FreeSpaceConfig().min_counted and np.isnan(fraction)
+
+
+def test_the_checks_work_elementwise_on_stored_records():
+    rule = FreeSpaceRule(max_violation=0.15, min_inlier_ratio=0.3)
+    cfg = VerificationConfig(min_inlier_ratio=0.5, max_gicp_error=10.0, min_correspondence_inliers=5, free_space=rule)
+    ratio = np.array([0.6, 0.35, 0.35, 0.6, 0.35])
+    fs = np.array([0.05, 0.05, 0.2, 0.2, np.nan])
+    inl, chi, coarse, free, path = threshold_checks(ratio, np.ones(5), np.ones(5, bool), np.full(5, 9), cfg, fs)
+    accepted = ((inl & coarse) | path) & chi & free
+    assert accepted.tolist() == [True, True, False, False, False]
+    assert inl.tolist() == [True, False, False, True, False]   # each check as it stands
+    assert free.tolist() == [True, True, False, False, True]    # NaN: not measured, not rejected
+
+
+def test_the_correlative_search_is_not_accepted_by_free_space(room_registration):
+    r = replace(room_registration, inlier_ratio=0.9, free_space=0.01, gicp_error=1.0)
+    assert not verify(r, VerificationConfig.for_describer(CORRELATIVE)).accepted
+    assert verify(r, VerificationConfig.for_describer("pinnet")).accepted
+
+
+def test_two_stages_agreeing_on_a_pose_that_contradicts_free_space_are_not_accepted(room_registration):
+    strict = VerificationConfig(min_inlier_ratio=0.99, max_gicp_error=float("inf"), min_correspondence_inliers=0,
+                                free_space=FreeSpaceRule(max_violation=0.15, min_inlier_ratio=0.95))
+    for fs, agreed in ((0.3, False), (0.05, True)):
+        r = replace(room_registration, inlier_ratio=0.5, free_space=fs, gicp_error=1.0, coarse_ok=True)
+        stages = [Stage(name, lambda r=r: r, strict) for name in ("a", "b")]
+        got = register_cascade(stages, agreement=AgreementConfig(min_inlier_ratio=0.36))
+        assert got.verdict.accepted is agreed and (got.verdict.agreed_with == "a") is agreed
