@@ -14,7 +14,9 @@ so relative rotations span up to 180 deg. Recall: RE < 5 deg and TE < 2 m after 
 registration is accepted by its describer's thresholds (``VerificationConfig.for_describer``);
 the last row also accepts a pair when two stages' rejected registrations agree on its pose
 (``AgreementConfig``, opt-in); "accepted with a wrong pose" counts accepted candidates of any kind whose pose is not within
-the recall bounds of the truth. Time per candidate: the description of both scans by every
+the recall bounds of the truth, "wrong accepted at their true pose" the wrong candidates (> 30 m apart) accepted with a
+right pose -- scans that share the place (their true structure overlap is printed). The tuned thresholds include the
+free-space rule (``verification.FREE_SPACE``); two rows show the default without it. Time per candidate: the description of both scans by every
 describer the candidate reached (each scan is described once and its time charged to every
 candidate that uses it, as if described for it) plus the registration(s), median over loops.
 Each stage registers a candidate once; the cascades reuse those registrations.
