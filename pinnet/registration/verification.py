@@ -111,6 +111,8 @@ class VerificationConfig:
 #:   pair > 30 m apart); right loop poses go down to 0.263 (VLP-16 pairs 20 m apart).
 #:
 #: With both, 948 of the 955 correctly registered loop poses there pass and no wrong pose does.
+#: The rule asks nothing of the correspondences (``coarse_ok`` either way, as measured): GICP
+#: can land a pose right from a coarse step that could not fit, and free space judges the pose.
 #:
 #: Not for the correlative search (``TUNED[CORRELATIVE]``): first it had the rule too, and on
 #: held-out worlds 250-254 (VLP-16, 170 wrong candidates) 4 of its wrong poses passed it. The
