@@ -337,8 +337,9 @@ def register_pairs(
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Register frame pairs of the sequence folder SEQ (its pose file is never read): {"source",
-    "target", "T" (target-from-source), "inlier_ratio", "gicp_error", "accepted", "describer" (the
-    stage that gave T), "time_ms"} per pair."""
+    "target", "T" (target-from-source), "inlier_ratio", "gicp_error", "free_space" (structure T puts
+    where the other scan's beams passed through), "accepted", "describer" (the stage that gave T),
+    "time_ms"} per pair."""
     _single_threaded_blas()
     from pinnet.batch.describers import DescriberUnavailable
     from pinnet.batch.register_pairs import RegisterPairsConfig, register_pairs as run

@@ -151,9 +151,12 @@ def test_the_correlative_search_is_not_accepted_by_free_space(room_registration)
     assert verify(r, VerificationConfig.for_describer("pinnet")).accepted
 
 
-def test_two_stages_agreeing_on_a_pose_that_contradicts_free_space_are_not_accepted(room_registration):
+@pytest.mark.parametrize("rule", [FreeSpaceRule(max_violation=0.15, min_inlier_ratio=0.95), None],
+                         ids=["stage-has-rule", "stage-without-rule"])
+def test_two_stages_agreeing_on_a_pose_that_contradicts_free_space_are_not_accepted(room_registration, rule):
+    # (without a rule of its own -- the correlative search's thresholds -- the pose is still measured)
     strict = VerificationConfig(min_inlier_ratio=0.99, max_gicp_error=float("inf"), min_correspondence_inliers=0,
-                                free_space=FreeSpaceRule(max_violation=0.15, min_inlier_ratio=0.95))
+                                free_space=rule)
     for fs, agreed in ((0.3, False), (0.05, True)):
         r = replace(room_registration, inlier_ratio=0.5, free_space=fs, gicp_error=1.0, coarse_ok=True)
         stages = [Stage(name, lambda r=r: r, strict) for name in ("a", "b")]

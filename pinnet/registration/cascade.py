@@ -38,7 +38,7 @@ from .correlative import CorrelativeConfig, correlative_register
 from .gicp import PreparedCloud
 from .pipeline import RegistrationConfig, better_of, register, same_pose
 from .results import RegistrationResult
-from .verification import CORRELATIVE, Verdict, VerificationConfig, verify
+from .verification import CORRELATIVE, FREE_SPACE, Verdict, VerificationConfig, verify
 
 
 @dataclass(frozen=True)
@@ -114,7 +114,9 @@ def register_cascade(stages: Sequence[Stage], inlier_radius: float = Registratio
             return CascadeResult(result, verdict, stage.name, tuple(tried))
         # a stage that could not fit (coarse_ok False) refines a pose it did not find: no evidence;
         # a pose that contradicts free space is not made acceptable by another stage finding it
-        credible = verdict.gicp_error_ok and result.coarse_ok and verdict.free_space_ok
+        # (measured against FREE_SPACE whatever the stage's own thresholds: the correlative
+        # search's have no free-space rule, yet its pose may contradict free space)
+        credible = verdict.gicp_error_ok and result.coarse_ok and not result.free_space > FREE_SPACE.max_violation
         if agreement is not None and credible and result.inlier_ratio >= agreement.min_inlier_ratio:
             partner = next((name for name, other in earlier
                             if same_pose(other.T, result.T, inlier_radius, agreement.degrees)), None)
