@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .gicp import MIN_STRUCTURE_POINTS, PreparedCloud
+from .gicp import PreparedCloud
 from .matching import Matches
 from .pipeline import CoarseAlignment, RegistrationConfig, better_of, refine
 from .results import RegistrationResult
@@ -92,7 +92,7 @@ class _Grid:
 
 
 def _structure_xy(cloud: PreparedCloud) -> np.ndarray:
-    pts = cloud.points[cloud.structure] if cloud.structure.sum() >= MIN_STRUCTURE_POINTS else cloud.points
+    pts = cloud.structure_points()
     return np.asarray(pts[:, :2], np.float64)
 
 

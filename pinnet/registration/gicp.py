@@ -62,6 +62,11 @@ class PreparedCloud:
     def __len__(self) -> int:
         return len(self.points)
 
+    def structure_points(self) -> np.ndarray:
+        """The structure voxels, or all of them when there are fewer than MIN_STRUCTURE_POINTS
+        (an open field): what overlap and free space are judged on."""
+        return self.points[self.structure] if self.structure.sum() >= MIN_STRUCTURE_POINTS else self.points
+
 
 def prepare_cloud(points: np.ndarray, voxel: float = GicpConfig.voxel,
                   num_neighbors: int = GicpConfig.num_neighbors,
@@ -117,9 +122,7 @@ def inlier_ratio(source: PreparedCloud, target: PreparedCloud, T: np.ndarray, ra
     ``structure_only``: count only the source's non-horizontal voxels (see
     ``HORIZONTAL_NORMAL_Z``), unless it has fewer than ``MIN_STRUCTURE_POINTS`` of them.
     """
-    pts = source.points
-    if structure_only and source.structure.sum() >= MIN_STRUCTURE_POINTS:
-        pts = pts[source.structure]
+    pts = source.structure_points() if structure_only else source.points
     if len(pts) == 0:
         return 0.0
     moved = pts @ T[:3, :3].T + T[:3, 3]

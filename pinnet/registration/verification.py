@@ -29,8 +29,9 @@ beams passed through -- which overlap cannot see:
   passed (a wrong pose that happens to put walls on walls still puts others in the street);
 * one that violates no more than that and whose structure inlier ratio reaches the rule's own
   ``min_inlier_ratio`` is accepted without the correspondence count or the stage's own inlier
-  ratio (the chi^2 check still applies): sparse scans far apart share too little structure for the overlap threshold chosen
-  on dense close ones, yet a right pose of them contradicts nothing.
+  ratio (the chi^2 check still applies): sparse scans far apart share too little structure
+  for the overlap threshold chosen on dense close ones, yet a right pose of them contradicts
+  nothing.
 
 How the thresholds were chosen is in :data:`VerificationConfig`'s docstring.
 """

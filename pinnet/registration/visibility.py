@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .gicp import MIN_STRUCTURE_POINTS, PreparedCloud
+from .gicp import PreparedCloud
 
 
 @dataclass(frozen=True)
@@ -85,11 +85,6 @@ def violation_fraction(points: np.ndarray, T: np.ndarray, target_points: np.ndar
     return (float(violates.sum()) / n if n >= config.min_counted else float("nan")), n
 
 
-def _structure(cloud: PreparedCloud) -> np.ndarray:
-    """The voxels the check moves: structure, unless there is too little of it (as inlier_ratio)."""
-    return cloud.points[cloud.structure] if cloud.structure.sum() >= MIN_STRUCTURE_POINTS else cloud.points
-
-
 def free_space_violation(source: PreparedCloud, target: PreparedCloud, T: np.ndarray,
                          config: FreeSpaceConfig = FreeSpaceConfig()) -> float:
     """The larger of the two ways' violating fractions (module docstring): 0 for a pose that
@@ -97,6 +92,6 @@ def free_space_violation(source: PreparedCloud, target: PreparedCloud, T: np.nda
     NaN when neither way counted enough voxels (nothing to say: verification ignores it)."""
     if not np.all(np.isfinite(T)):
         return float("nan")
-    forward, _ = violation_fraction(_structure(source), T, target.points, target.origin, config)
-    backward, _ = violation_fraction(_structure(target), np.linalg.inv(T), source.points, source.origin, config)
+    forward, _ = violation_fraction(source.structure_points(), T, target.points, target.origin, config)
+    backward, _ = violation_fraction(target.structure_points(), np.linalg.inv(T), source.points, source.origin, config)
     return float(np.nanmax([forward, backward])) if np.isfinite([forward, backward]).any() else float("nan")
