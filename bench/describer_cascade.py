@@ -13,12 +13,14 @@ nearest by PinNet's d(P, Q) among the world's drawn scans (what a retrieval stag
 so relative rotations span up to 180 deg. Recall: RE < 5 deg and TE < 2 m after GICP; a
 registration is accepted by its describer's thresholds (``VerificationConfig.for_describer``);
 the last row also accepts a pair when two stages' rejected registrations agree on its pose
-(``AgreementConfig``, opt-in); "accepted with a wrong pose" counts accepted candidates of any kind whose pose is not within
-the recall bounds of the truth, "wrong accepted at their true pose" the wrong candidates (> 30 m apart) accepted with a
-right pose -- scans that share the place (their true structure overlap is printed). The tuned thresholds include the
-free-space rule (``verification.FREE_SPACE``); two rows show the default without it. Time per candidate: the description of both scans by every
-describer the candidate reached (each scan is described once and its time charged to every
-candidate that uses it, as if described for it) plus the registration(s), median over loops.
+(``AgreementConfig``, opt-in); "accepted with a wrong pose" counts accepted candidates of any kind
+whose pose is not within the recall bounds of the truth, "wrong accepted at their true pose" the
+wrong candidates (> 30 m apart) accepted with a right pose -- scans that share the place (their true
+structure overlap is printed). The tuned thresholds include the free-space rule
+(``verification.FREE_SPACE``); two rows show the default without it. Time per candidate: the
+description of both scans by every describer the candidate reached (each scan is described once and
+its time charged to every candidate that uses it, as if described for it) plus the registration(s),
+median over loops.
 Each stage registers a candidate once; the cascades reuse those registrations.
 """
 
@@ -26,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import os
-from dataclasses import replace
 import sys
 import time
 from pathlib import Path
@@ -107,7 +108,8 @@ def main() -> None:
     seeds = parse_seeds(args.seeds)
     t_start = time.perf_counter()
     describers = {name: make_describer(name, None, args.threads) for name in ("pinnet", "fpfh")}
-    verification = {name: VerificationConfig.for_describer(name) for name in (*describers, CORRELATIVE)}
+    verification = {(name, rule): VerificationConfig.for_describer(name, rule)
+                    for name in (*describers, CORRELATIVE) for rule in (True, False)}
     cfg = RegistrationConfig()
     rng = np.random.default_rng(7)
     rows = {name: [] for name in ORDERS}   # per candidate: (ok, accepted, stages reached, seconds, TE, RE)
@@ -152,8 +154,7 @@ def main() -> None:
                 return done[name][0]
 
             for label, (order, agreement, free_space) in ORDERS.items():
-                stages = [Stage(n, lambda n=n: made(n), verification[n] if free_space
-                                else replace(verification[n], free_space=None)) for n in order]
+                stages = [Stage(n, lambda n=n: made(n), verification[n, free_space]) for n in order]
                 c = register_cascade(stages, cfg.inlier_radius, agreement)
                 seconds = sum(done[n][1] + (0.0 if n == CORRELATIVE else desc_s[n, a] + desc_s[n, b])
                               for n in c.tried)
@@ -168,7 +169,7 @@ def main() -> None:
             for n, (r, _) in done.items():   # what each stage's inlier ratio says, for its threshold
                 re, te = registration_errors(r.T[None], T_gt[None])
                 ratios.setdefault(n, []).append((kind, bool(re[0] < 5.0 and te[0] < 2.0), r.inlier_ratio))
-                v = verify(r, verification[n])
+                v = verify(r, verification[n, True])
                 record["stages"][n] = dict(T=r.T, inlier_ratio=r.inlier_ratio, accepted=v.accepted,
                                            gicp_error_ok=v.gicp_error_ok, count=r.num_correspondence_inliers,
                                            coarse_ok=r.coarse_ok, gicp_error=r.gicp_error, free_space=r.free_space)
@@ -200,8 +201,8 @@ def main() -> None:
     if default.any():
         print(f"\nWrong candidates (> 30 m apart) the default accepted at their true pose share structure: at the "
               f"true pose {np.median(true_overlap[default]):.2f} of the source's structure lies on the target "
-              f"(median; min {true_overlap[default].min():.2f}), against {np.median(true_overlap[wrong & ~default]):.2f} "
-              f"for the other wrong candidates.")
+              f"(median; min {true_overlap[default].min():.2f}), against "
+              f"{np.median(true_overlap[wrong & ~default]):.2f} for the other wrong candidates.")
     print("\nStructure inlier ratio of each stage's own registrations (what its threshold is chosen on):\n")
     print("| stage | highest of a wrong pose | lowest of a right loop pose | right loop poses above the highest wrong one |")
     print("|---|---|---|---|")

@@ -140,7 +140,7 @@ def main() -> None:
 
     describer = make_describer(args.describer, args.weights, args.threads)
     # the records hold no scans, so the free-space rule cannot be applied: the tuned thresholds without it
-    verification = replace(VerificationConfig.for_describer(args.describer), free_space=None)
+    verification = VerificationConfig.for_describer(args.describer, free_space=False)
     records = args.records
     if records is not None and records.suffix != ".npz":
         records = Path(f"{records}.npz")   # the name numpy writes anyway

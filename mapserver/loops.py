@@ -132,8 +132,8 @@ class LoopConfig:
             raise ValueError(f"unknown describer {describer!r}; choose one of {sorted(DESCRIBER_DIMS)}")
         # Without the free-space rule of the tuned thresholds, as detect-loops' engine: it is not
         # measured on fleets yet (and a keyframe's dense scan must be in its sensor's frame for it).
-        verification = overrides.get("verification") or replace(VerificationConfig.for_describer(describer),
-                                                                 free_space=None)
+        tuned = VerificationConfig.for_describer(describer, free_space=False)
+        verification = overrides.get("verification") or tuned
         overrides["verification"] = verification
         overrides.setdefault("min_candidate_inliers", verification.min_correspondence_inliers)  # type: ignore[attr-defined]
         return cls(dim=int(dim or DESCRIBER_DIMS[describer]), **overrides)  # type: ignore[arg-type]

@@ -148,6 +148,7 @@ def test_each_describer_gets_its_own_tuned_thresholds():
         loops = LoopConfig.for_describer(name) if name in ("fpfh", "pinnet") else None
         if loops is not None:
             assert loops.verification == replace(tuned, free_space=None)
+            assert loops.verification == VerificationConfig.for_describer(name, free_space=False)
             assert loops.min_candidate_inliers == tuned.min_correspondence_inliers
         assert LoopEngine(8, 16, EngineConfig(), name).verification == replace(tuned, free_space=None)
     # an explicit configuration wins over the tuned one

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from collections.abc import Callable, Collection
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -161,8 +161,7 @@ class LoopEngine:
         # The describer's tuned thresholds without their free-space rule, until it is measured on
         # place recognition: it was chosen on registration candidates (one per pair), and a
         # sequence asks it of every frame's few best candidates (register-pairs applies it).
-        self.verification = config.verification or replace(VerificationConfig.for_describer(describer),
-                                                           free_space=None)
+        self.verification = config.verification or VerificationConfig.for_describer(describer, free_space=False)
         self.database = DescriptorDatabase(dim, database_config(max_keypoints, config))
         self._clouds: OrderedDict[int, PreparedCloud] = OrderedDict()
 

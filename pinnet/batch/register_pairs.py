@@ -187,7 +187,8 @@ def register_pairs(sequence: str | PathLike[str], pairs: str | PathLike[str], ou
                 accepted += int(ok)
                 writer.write({"source": i, "target": j, "T": transform_list(T),
                               "inlier_ratio": finite_or_none(ratio), "gicp_error": finite_or_none(chi2),
-                              "free_space": finite_or_none(free_space), "accepted": bool(ok), "describer": used, "time_ms": round(ms, 3)})
+                              "free_space": finite_or_none(free_space), "accepted": bool(ok), "describer": used,
+                              "time_ms": round(ms, 3)})
                 for f in {i, j}:
                     if last_use[f] == k:
                         frames.pop(f, None)

@@ -38,7 +38,7 @@ How the thresholds were chosen is in :data:`VerificationConfig`'s docstring.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -92,10 +92,12 @@ class VerificationConfig:
     free_space: FreeSpaceRule | None = None     # module docstring; None: free space is not looked at
 
     @classmethod
-    def for_describer(cls, describer: str) -> "VerificationConfig":
-        """The thresholds tuned for a describer's registrations (:data:`TUNED`, each with the
-        free-space rule); the FPFH ones for a describer that has none."""
-        return TUNED.get(describer, TUNED["fpfh"])
+    def for_describer(cls, describer: str, free_space: bool = True) -> "VerificationConfig":
+        """The thresholds tuned for a describer's registrations (:data:`TUNED`, the describers'
+        with the free-space rule); the FPFH ones for a describer that has none. ``free_space``
+        False: without the rule (where it is not measured, or no scans are at hand)."""
+        tuned = TUNED.get(describer, TUNED["fpfh"])
+        return tuned if free_space else replace(tuned, free_space=None)
 
 
 #: The free-space rule of every describer's tuned thresholds (:data:`TUNED`; the violation does
