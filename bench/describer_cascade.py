@@ -16,7 +16,8 @@ the last row also accepts a pair when two stages' rejected registrations agree o
 (``AgreementConfig``, opt-in); "accepted with a wrong pose" counts accepted candidates of any kind
 whose pose is not within the recall bounds of the truth, "wrong accepted at their true pose" the
 wrong candidates (> 30 m apart) accepted with a right pose -- scans that share the place (their true
-structure overlap is printed). The tuned thresholds include the free-space rule
+structure overlap is printed); "sharing no place": the wrong candidates whose true structure overlap is
+below any ratio verification accepts (``SHARED_PLACE``), which can only be accepted with a wrong pose. The tuned thresholds include the free-space rule
 (``verification.FREE_SPACE``); two rows show the default without it. Time per candidate: the
 description of both scans by every describer the candidate reached (each scan is described once and
 its time charged to every candidate that uses it, as if described for it) plus the registration(s),
@@ -59,10 +60,15 @@ from pinnet.registration.cascade import AgreementConfig  # noqa: E402
 from pinnet.registration.correlative import correlative_register  # noqa: E402
 from pinnet.registration.simulated import simulated_pairs  # noqa: E402
 from pinnet.registration.tuning import STYLES  # noqa: E402
-from pinnet.registration.verification import CORRELATIVE  # noqa: E402
+from pinnet.registration.verification import CORRELATIVE, FREE_SPACE, TUNED  # noqa: E402
 from pinnet.training.splits import parse_seeds  # noqa: E402
 
 CASCADE = ("pinnet", "fpfh", CORRELATIVE)   # register-pairs' default
+# A wrong candidate "shares no place" when, at its true pose, less of the source's structure lies
+# on the target than any verification path accepts (the free-space rule's ratio, the lowest):
+# it cannot be accepted at its true pose, so each one accepted is a wrong constraint. The > 30 m
+# label alone also counts scans that really overlap, which a map should accept.
+SHARED_PLACE = min([FREE_SPACE.min_inlier_ratio] + [c.min_inlier_ratio for c in TUNED.values()])
 # label: (stages in order, agreement, the free-space rule of the tuned thresholds on)
 ORDERS = {"PinNet": (("pinnet",), None, True), "FPFH": (("fpfh",), None, True),
           "correlative search": ((CORRELATIVE,), None, True),
@@ -181,11 +187,13 @@ def main() -> None:
     print(f"# Describer cascade: {args.sensor}, loop pairs <= {args.radius:g} m"
           + (", every scan turned by a random yaw" if args.random_yaw else "")
           + f", worlds {args.seeds} ({loop.sum()} loop pairs, {wrong.sum()} wrong candidates of which {hard.sum()} hard)\n")
-    print("| method | loop recall | mean TE [m] / RE [deg] | loops accepted | wrong rejected | hard rejected "
+    true_overlap = np.array(overlaps)
+    apart = wrong & (true_overlap < SHARED_PLACE)
+    print(f"| method | loop recall | mean TE [m] / RE [deg] | loops accepted | wrong rejected | hard rejected "
+          f"| wrong rejected, sharing no place ({apart.sum()}) "
           "| wrong accepted at their true pose | accepted with a wrong pose | loops that reached a 2nd describer "
           "| time per loop candidate [ms] |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    true_overlap = np.array(overlaps)
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     harmless = {}
     for label, r in rows.items():
         ok, acc, reached, sec, te, re = (np.array(x) for x in zip(*r))
@@ -195,7 +203,7 @@ def main() -> None:
               f"| {te[good].mean():.3f} / {re[good].mean():.3f} "
               f"| {acc[loop].mean():.1%} ({acc[loop].sum()}/{loop.sum()}) "
               f"| {1 - acc[wrong].mean():.1%} ({(~acc[wrong]).sum()}/{wrong.sum()}) "
-              f"| {1 - acc[hard].mean():.1%} | {harmless[label].sum()} | {(acc & ~ok).sum()} "
+              f"| {1 - acc[hard].mean():.1%} | {1 - acc[apart].mean():.1%} | {harmless[label].sum()} | {(acc & ~ok).sum()} "
               f"| {(reached[loop] > 1).sum()} | {1e3 * np.median(sec[loop]):.0f} |", flush=True)
     default = harmless["PinNet, then FPFH, then correlative (default)"]
     if default.any():

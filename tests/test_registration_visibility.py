@@ -12,8 +12,9 @@ import pytest
 from pinnet.registration import Stage, VerificationConfig, prepare_cloud, register_cascade, se3_exp, verify
 from pinnet.registration.cascade import AgreementConfig
 from pinnet.registration.correlative import correlative_register
+from pinnet.registration.pipeline import better_of
 from pinnet.registration.prior import refine_from_prior
-from pinnet.registration.verification import CORRELATIVE, FreeSpaceRule, threshold_checks
+from pinnet.registration.verification import CORRELATIVE, FreeSpaceRule, accepted_by, threshold_checks
 from pinnet.registration.visibility import FreeSpaceConfig, free_space_violation, violation_fraction
 
 ROOM = np.array([[-10.0, 10.0], [-5.0, 5.0], [-1.5, 2.5]])   # x, y, z limits of a box room [m]
@@ -116,7 +117,22 @@ def test_a_consistent_pose_is_accepted_below_the_stages_own_thresholds(room_regi
     assert not verify(replace(r, inlier_ratio=0.31, free_space=0.16), never).accepted  # contradicts
     assert not verify(replace(r, inlier_ratio=0.31, free_space=float("nan")), never).accepted   # not measured
     assert not verify(replace(r, inlier_ratio=0.31, free_space=0.1, gicp_error=float("inf")),
-                      replace(never, max_gicp_error=290.0)).accepted   # the chi^2 gate still applies
+                      replace(never, max_gicp_error=290.0)).accepted   # no fit: the chi^2 gate still applies
+
+
+def test_a_consistent_pose_gicp_moved_far_from_a_fitted_coarse_pose_is_accepted(room_registration):
+    # chi^2 judges how far GICP moved the coarse pose; from a fit, free space judges where it landed
+    rule = FreeSpaceRule(max_violation=0.15, min_inlier_ratio=0.3)
+    strict = VerificationConfig(min_inlier_ratio=0.5, max_gicp_error=290.0, min_correspondence_inliers=10,
+                                free_space=rule)
+    far = replace(room_registration, inlier_ratio=0.9, gicp_error=1e4, coarse_ok=True, num_correspondence_inliers=50)
+    v = verify(replace(far, free_space=0.05), strict)
+    assert v.accepted and v.by_free_space and not v.gicp_error_ok
+    assert not verify(replace(far, free_space=0.05), replace(strict, free_space=None)).accepted   # rule off
+    assert not verify(replace(far, free_space=0.05, coarse_ok=False), strict).accepted           # no fit
+    assert not verify(replace(far, free_space=0.05, inlier_ratio=0.29), strict).accepted         # too little
+    v = verify(replace(far, free_space=0.2), strict)
+    assert not v.accepted and v.reasons == ("GICP error above threshold", "pose contradicts the free space the scans saw")
 
 
 def test_a_registration_measures_free_space_at_the_pose_it_returns(room_pair):
@@ -139,8 +155,7 @@ def test_the_checks_work_elementwise_on_stored_records():
     ratio = np.array([0.6, 0.35, 0.35, 0.6, 0.35])
     fs = np.array([0.05, 0.05, 0.2, 0.2, np.nan])
     inl, chi, coarse, free, path = threshold_checks(ratio, np.ones(5), np.ones(5, bool), np.full(5, 9), cfg, fs)
-    accepted = ((inl & coarse) | path) & chi & free
-    assert accepted.tolist() == [True, True, False, False, False]
+    assert accepted_by(inl, chi, coarse, free, path).tolist() == [True, True, False, False, False]
     assert inl.tolist() == [True, False, False, True, False]   # each check as it stands
     assert free.tolist() == [True, True, False, False, True]    # NaN: not measured, not rejected
 
@@ -162,3 +177,13 @@ def test_two_stages_agreeing_on_a_pose_that_contradicts_free_space_are_not_accep
         stages = [Stage(name, lambda r=r: r, strict) for name in ("a", "b")]
         got = register_cascade(stages, agreement=AgreementConfig(min_inlier_ratio=0.36))
         assert got.verdict.accepted is agreed and (got.verdict.agreed_with == "a") is agreed
+
+
+def test_of_two_poses_the_one_consistent_with_free_space_is_kept_over_more_overlap(room_registration):
+    consistent = replace(room_registration, inlier_ratio=0.4, free_space=0.05)
+    contradicting = replace(room_registration, T=se3_exp(np.array([0, 0, 0.5, 3.0, 0, 0])) @ room_registration.T,
+                            inlier_ratio=0.8, free_space=0.4)
+    for first, second in ((consistent, contradicting), (contradicting, consistent)):
+        assert better_of(first, second, 0.5) is consistent
+    unmeasured = replace(contradicting, free_space=float("nan"))   # not measured: overlap decides
+    assert better_of(consistent, unmeasured, 0.5) is unmeasured

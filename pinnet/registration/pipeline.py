@@ -20,6 +20,7 @@ from .results import RegistrationResult
 from .robust import RobustConfig, RobustFit, robust_fit
 from .se3 import invert, se3_log, so3_log
 from .upright import UprightConfig, upright_coarse
+from .verification import FREE_SPACE
 from .visibility import free_space_violation
 
 
@@ -121,10 +122,17 @@ def register(source: Description, target: Description, source_cloud: PreparedClo
     return result
 
 
-def better_of(first: RegistrationResult, second: RegistrationResult, radius: float) -> RegistrationResult:
-    """Of two refinements of one pair: when GICP took both to the same pose, the one whose
-    coarse step kept more consistent correspondences (what verification counts); otherwise the
-    pose that leaves more source structure on the target. Ties keep the first."""
+def better_of(first: RegistrationResult, second: RegistrationResult, radius: float,
+              max_violation: float = FREE_SPACE.max_violation) -> RegistrationResult:
+    """Of two refinements of one pair: a pose that contradicts free space (violation above
+    ``max_violation``, the verification rule's) loses to one that does not -- overlap alone can
+    prefer a wrong pose that puts walls on walls and others in the street, which verification
+    then rejects, losing the consistent one; then, when GICP took both to the same pose, the one
+    whose coarse step kept more consistent correspondences (what verification counts); otherwise
+    the pose that leaves more source structure on the target. Ties keep the first."""
+    first_contradicts, second_contradicts = (r.free_space > max_violation for r in (first, second))  # NaN: no
+    if first_contradicts != second_contradicts:
+        return first if second_contradicts else second
     if same_pose(first.T, second.T, radius):
         return second if second.num_correspondence_inliers > first.num_correspondence_inliers else first
     return second if second.inlier_ratio > first.inlier_ratio else first

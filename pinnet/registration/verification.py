@@ -1,7 +1,8 @@
 """Outlier rejection for loop-closure candidates (paper, section III-D).
 
-A registered candidate is rejected when (the first and third checks may be passed by the
-free-space rule below instead)
+A registered candidate is rejected when (with a free-space rule, below, a pose consistent with
+free space may pass the first and third checks, and with a fitted coarse step the second,
+instead)
 
 * the post-alignment inlier ratio (``RegistrationResult.inlier_ratio``: the fraction of the
   source's downsampled *structure* voxels -- surfaces that are not horizontal -- with a target
@@ -29,9 +30,15 @@ beams passed through -- which overlap cannot see:
   passed (a wrong pose that happens to put walls on walls still puts others in the street);
 * one that violates no more than that and whose structure inlier ratio reaches the rule's own
   ``min_inlier_ratio`` is accepted without the correspondence count or the stage's own inlier
-  ratio (the chi^2 check still applies): sparse scans far apart share too little structure
-  for the overlap threshold chosen on dense close ones, yet a right pose of them contradicts
-  nothing.
+  ratio: sparse scans far apart share too little structure for the overlap threshold chosen on
+  dense close ones, yet a right pose of them contradicts nothing. It still needs the chi^2
+  check OR a coarse step that fitted (the robust step found its minimal consistent set,
+  ``RegistrationResult.coarse_ok``, whatever the count): chi^2 judges the coarse pose -- how far
+  GICP had to move it -- not the pose GICP reached, and on 16-beam pairs 20 m apart a fitted
+  coarse pose 1-2 m off is common, GICP lands it right, and chi^2 (93-1 060 there) rejected it;
+  free space and overlap judge the reached pose itself (:data:`FREE_SPACE`'s comment has the
+  measurements). A pose from no fit and far from it (chi^2 above the threshold) is not
+  accepted: nothing but GICP's basin stands behind it.
 
 How the thresholds were chosen is in :data:`VerificationConfig`'s docstring.
 """
@@ -116,6 +123,14 @@ class VerificationConfig:
 #: With both, 948 of the 955 correctly registered loop poses there pass and no wrong pose does.
 #: The rule asks nothing of the correspondences (``coarse_ok`` either way, as measured): GICP
 #: can land a pose right from a coarse step that could not fit, and free space judges the pose.
+#: It first also asked chi^2 of every pose; since 2026-12-25 a pose from a fitted coarse step
+#: passes without it (module docstring). On the same validation records that accepts 19 more
+#: right loop poses and no wrong one (the rule's wrong-pose region, violation <= 0.15 and ratio
+#: >= 0.31, holds no descriptor-stage pose there with or without chi^2: the one wrong pose in it
+#: of any stage of the records of worlds 150-174 and 250-254, an FPFH pose at 0.353 / 0.150 on
+#: VLP-16 world 254, came from no fit with chi^2 35 046), VLP-16 loops kept 110 -> 112 of 120 by the
+#: default cascade; on the records of worlds 250-254 (already spent on the rule's first form)
+#: 110 -> 117. Measured after the change on worlds 260-264 (docs/BENCHMARKS.md, "Free space").
 #:
 #: Not for the correlative search (``TUNED[CORRELATIVE]``): first it had the rule too, and on
 #: held-out worlds 250-254 (VLP-16, 170 wrong candidates) 4 of its wrong poses passed it. The
@@ -172,13 +187,13 @@ class Verdict:
     coarse_ok: bool
     agreed_with: str | None = None   # accepted because this earlier stage found the same pose (cascade.py)
     free_space_ok: bool = True       # the pose broke no more free space than FreeSpaceRule.max_violation
-    by_free_space: bool = False      # accepted by the free-space rule where inlier ratio or correspondences failed
+    by_free_space: bool = False      # accepted by the free-space rule where inlier ratio, correspondences or chi^2 failed
 
     @property
     def reasons(self) -> tuple[str, ...]:
         """Why the candidate was rejected (empty when accepted). With a free-space rule, a
-        registration whose inlier ratio or correspondences failed was also not consistent
-        enough with free space for the rule to accept it."""
+        registration whose inlier ratio, correspondences or chi^2 failed was also not
+        consistent enough with free space for the rule to accept it."""
         if self.accepted:
             return ()
         out = []
@@ -198,8 +213,8 @@ def threshold_checks(inlier_ratio, gicp_error, coarse_ok, num_correspondence_inl
     """The checks of the module docstring, elementwise over scalars or arrays (the tuning
     scores stored records with the same function ``verify`` uses): the inlier ratio, chi^2 and
     correspondence checks as they stand, then free space -- not contradicted (``free``), and
-    consistent with enough overlap for the free-space rule to accept (``free_path``). A
-    registration is accepted when ``((inl & coarse) | free_path) & chi & free``.
+    consistent with enough overlap for the free-space rule to accept, with chi^2 or a fitted
+    coarse step behind it (``free_path``); :func:`accepted_by` combines them.
     ``free_space`` None or NaN: not measured, so neither rejected nor accepted by it."""
     ratio = np.asarray(inlier_ratio, np.float64)
     inl = ratio >= config.min_inlier_ratio
@@ -207,15 +222,22 @@ def threshold_checks(inlier_ratio, gicp_error, coarse_ok, num_correspondence_inl
     enough = np.asarray(num_correspondence_inliers) >= config.min_correspondence_inliers
     if config.overlap_inlier_ratio is not None:
         enough = enough | (ratio >= config.overlap_inlier_ratio)
-    coarse = np.asarray(coarse_ok, bool) & enough
+    fitted = np.asarray(coarse_ok, bool)
+    coarse = fitted & enough
     free = np.ones(np.broadcast(inl, coarse).shape, bool)
     free_path = np.zeros_like(free)
     rule = config.free_space
     if rule is not None and free_space is not None:
         fs = np.asarray(free_space, np.float64)
         free = free & ~(fs > rule.max_violation)          # NaN compares False: not rejected
-        free_path = free_path | ((fs <= rule.max_violation) & (ratio >= rule.min_inlier_ratio))
+        free_path = free_path | ((fs <= rule.max_violation) & (ratio >= rule.min_inlier_ratio) & (chi | fitted))
     return inl, chi, coarse, free, free_path
+
+
+def accepted_by(inl, chi, coarse, free, free_path):
+    """Acceptance from :func:`threshold_checks`' five checks (elementwise): the stage's own
+    three, or the free-space path; never a pose that contradicts free space."""
+    return ((inl & coarse & chi) | free_path) & free
 
 
 def verify(result: RegistrationResult, config: VerificationConfig = VerificationConfig()) -> Verdict:
@@ -225,5 +247,6 @@ def verify(result: RegistrationResult, config: VerificationConfig = Verification
     inl, chi, coarse, free, free_path = (bool(x) for x in threshold_checks(
         result.inlier_ratio, result.gicp_error, result.coarse_ok, result.num_correspondence_inliers, config,
         result.free_space))
-    accepted = ((inl and coarse) or free_path) and chi and free
-    return Verdict(accepted, inl, chi, coarse, free_space_ok=free, by_free_space=accepted and not (inl and coarse))
+    accepted = bool(accepted_by(inl, chi, coarse, free, free_path))
+    return Verdict(accepted, inl, chi, coarse, free_space_ok=free,
+                   by_free_space=accepted and not (inl and coarse and chi))
