@@ -16,9 +16,10 @@ the last row also accepts a pair when two stages' rejected registrations agree o
 (``AgreementConfig``, opt-in); "accepted with a wrong pose" counts accepted candidates of any kind
 whose pose is not within the recall bounds of the truth, "wrong accepted at their true pose" the
 wrong candidates (> 30 m apart) accepted with a right pose -- scans that share the place (their true
-structure overlap is printed); "sharing no place": the wrong candidates whose true structure overlap is
-below any ratio verification accepts (``SHARED_PLACE``), which can only be accepted with a wrong pose. The tuned thresholds include the free-space rule
-(``verification.FREE_SPACE``); two rows show the default without it. Time per candidate: the
+structure overlap is printed); "sharing no place": the wrong candidates whose true structure
+overlap is below any ratio verification accepts (``SHARED_PLACE``), which cannot pass at their
+true pose. The tuned thresholds include the free-space rule (``verification.FREE_SPACE``); two
+rows show the default without it. Time per candidate: the
 description of both scans by every describer the candidate reached (each scan is described once and
 its time charged to every candidate that uses it, as if described for it) plus the registration(s),
 median over loops.

@@ -131,6 +131,8 @@ def test_a_consistent_pose_gicp_moved_far_from_a_fitted_coarse_pose_is_accepted(
     assert not verify(replace(far, free_space=0.05), replace(strict, free_space=None)).accepted   # rule off
     assert not verify(replace(far, free_space=0.05, coarse_ok=False), strict).accepted           # no fit
     assert not verify(replace(far, free_space=0.05, inlier_ratio=0.29), strict).accepted         # too little
+    few = replace(far, free_space=0.05, inlier_ratio=0.35, num_correspondence_inliers=3)   # a fit, whatever the count
+    assert verify(few, strict).accepted and verify(few, strict).by_free_space
     v = verify(replace(far, free_space=0.2), strict)
     assert not v.accepted and v.reasons == ("GICP error above threshold", "pose contradicts the free space the scans saw")
 
@@ -156,6 +158,13 @@ def test_the_checks_work_elementwise_on_stored_records():
     fs = np.array([0.05, 0.05, 0.2, 0.2, np.nan])
     inl, chi, coarse, free, path = threshold_checks(ratio, np.ones(5), np.ones(5, bool), np.full(5, 9), cfg, fs)
     assert accepted_by(inl, chi, coarse, free, path).tolist() == [True, True, False, False, False]
+    # chi^2 failing: the stage's own path closes; the free-space one stays open from a fit only
+    far = np.full(5, 1e3)
+    fitted = np.array([True, True, False, True, True])
+    checks = threshold_checks(ratio, far, fitted, np.full(5, 9), cfg, fs)
+    assert accepted_by(*checks).tolist() == [True, True, False, False, False]
+    checks = threshold_checks(ratio, far, ~fitted, np.full(5, 9), cfg, fs)
+    assert accepted_by(*checks).tolist() == [False, False, False, False, False]
     assert inl.tolist() == [True, False, False, True, False]   # each check as it stands
     assert free.tolist() == [True, True, False, False, True]    # NaN: not measured, not rejected
 
@@ -187,3 +196,9 @@ def test_of_two_poses_the_one_consistent_with_free_space_is_kept_over_more_overl
         assert better_of(first, second, 0.5) is consistent
     unmeasured = replace(contradicting, free_space=float("nan"))   # not measured: overlap decides
     assert better_of(consistent, unmeasured, 0.5) is unmeasured
+    also_contradicting = replace(consistent, free_space=0.3)       # both contradict: overlap decides
+    assert better_of(also_contradicting, contradicting, 0.5) is contradicting
+    # a pose GICP slid off the scene sees nothing, so contradicts nothing: it does not win
+    slid_off = replace(consistent, T=se3_exp(np.array([0, 0, 0, 30.0, 0, 0])) @ room_registration.T,
+                       inlier_ratio=0.0, free_space=0.0)
+    assert better_of(slid_off, contradicting, 0.5) is contradicting

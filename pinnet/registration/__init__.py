@@ -60,7 +60,14 @@ from pinnet.registration.results import RegistrationResult
 from pinnet.registration.robust import RobustConfig, RobustFit, RobustMethod, clique_fit, ransac, robust_fit
 from pinnet.registration.se3 import mahalanobis_sq, se3_exp, se3_log
 from pinnet.registration.upright import UprightConfig
-from pinnet.registration.verification import FreeSpaceRule, Verdict, VerificationConfig, threshold_checks, verify
+from pinnet.registration.verification import (
+    FreeSpaceRule,
+    Verdict,
+    VerificationConfig,
+    accepted_by,
+    threshold_checks,
+    verify,
+)
 from pinnet.registration.visibility import FreeSpaceConfig, free_space_violation
 
 __all__ = [
@@ -72,5 +79,5 @@ __all__ = [
     "coarse_from_matches", "correlative_register", "correlative_stage", "descriptor_distances",
     "descriptor_stage", "free_space_violation", "gicp_refine", "inlier_ratio", "inter_scan_distance", "kabsch", "kabsch_batch",
     "kabsch_covariance", "mahalanobis_sq", "match_descriptors", "prepare_cloud", "ransac", "refine", "register",
-    "register_cascade", "robust_fit", "se3_exp", "se3_log", "threshold_checks", "verify",
+    "register_cascade", "robust_fit", "se3_exp", "se3_log", "threshold_checks", "verify", "accepted_by",
 ]

@@ -19,9 +19,10 @@ the next one on the same prepared clouds, and so on:
   pose as an earlier stage's is accepted. Off because agreement is not independence: GICP
   carries two coarse poses into the same wrong basin often enough that on held-out sparse
   16-beam scans it accepted wrong poses (docs/BENCHMARKS.md, "Registration cascade");
-* when none is accepted, the better of the rejected ones (:func:`pipeline.better_of`: the
-  same pose -> more consistent correspondences, otherwise more source structure on the
-  target), so a caller that wants a pose anyway (register-pairs' ``T``) gets the likelier one.
+* when none is accepted, the better of the rejected ones (:func:`pipeline.better_of`: one
+  consistent with free space before one contradicting it; then the same pose -> more
+  consistent correspondences, otherwise more source structure on the target), so a caller
+  that wants a pose anyway (register-pairs' ``T``) gets the likelier one.
 
 A stage registers (and a later describer describes) only when a pair reaches it, so a pair
 the first stage verifies costs what it cost before.

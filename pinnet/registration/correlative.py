@@ -7,8 +7,9 @@ poles; ``PreparedCloud.structure``) are rasterised into occupancy images of ``ce
 For every yaw of a coarse grid the turned source image is cross-correlated with the
 (slightly dilated) target image by FFT, which scores every horizontal translation at once;
 the best peaks of well-separated yaws are searched again on a finer yaw grid, and each
-becomes a coarse pose (yaw + translation, level) that GICP refines. The refinement that
-leaves the most source structure on the target is kept.
+becomes a coarse pose (yaw + translation, level) that GICP refines. Of the refinements,
+``pipeline.better_of`` keeps one (a pose consistent with free space before one that
+contradicts it, then the one leaving the most source structure on the target).
 
 Why: on sparse 16-beam pairs far apart both describers' correspondences can all be wrong
 (docs/BENCHMARKS.md, "Registration cascade"), while the scans' layout from above still agrees.

@@ -20,7 +20,7 @@ from .results import RegistrationResult
 from .robust import RobustConfig, RobustFit, robust_fit
 from .se3 import invert, se3_log, so3_log
 from .upright import UprightConfig, upright_coarse
-from .verification import FREE_SPACE
+from .verification import FREE_SPACE, FreeSpaceRule
 from .visibility import free_space_violation
 
 
@@ -33,8 +33,8 @@ class RegistrationConfig:
     inlier_radius: float = 0.5                 # m, for RegistrationResult.inlier_ratio
     calibration: InformationCalibration = DEFAULT_CALIBRATION
     # A second robust step on the same correspondences (e.g. RobustConfig(method="ransac")):
-    # both coarse poses are refined and the result whose GICP pose leaves more of the source's
-    # structure on the target (``inlier_ratio``) is kept. Ours, off by default: on sparse
+    # both coarse poses are refined and ``better_of`` keeps one (free space, then the structure
+    # left on the target, ``inlier_ratio``). Ours, off by default: on sparse
     # 16-beam pairs the clique and RANSAC fail on different pairs (docs/BENCHMARKS.md). Only
     # ``register`` honours it (register-pairs, detect-loops' engine, the benches); the map
     # server, tuning and localisation refine the one coarse pose they build themselves.
@@ -123,16 +123,27 @@ def register(source: Description, target: Description, source_cloud: PreparedClo
 
 
 def better_of(first: RegistrationResult, second: RegistrationResult, radius: float,
-              max_violation: float = FREE_SPACE.max_violation) -> RegistrationResult:
-    """Of two refinements of one pair: a pose that contradicts free space (violation above
-    ``max_violation``, the verification rule's) loses to one that does not -- overlap alone can
-    prefer a wrong pose that puts walls on walls and others in the street, which verification
-    then rejects, losing the consistent one; then, when GICP took both to the same pose, the one
-    whose coarse step kept more consistent correspondences (what verification counts); otherwise
-    the pose that leaves more source structure on the target. Ties keep the first."""
-    first_contradicts, second_contradicts = (r.free_space > max_violation for r in (first, second))  # NaN: no
-    if first_contradicts != second_contradicts:
-        return first if second_contradicts else second
+              rule: FreeSpaceRule = FREE_SPACE) -> RegistrationResult:
+    """Of two refinements of one pair: a pose the free-space rule could accept (violation at
+    most ``rule.max_violation``, overlap at least ``rule.min_inlier_ratio``) wins over one that
+    contradicts free space -- overlap alone can prefer a wrong pose that puts walls on walls and
+    others in the street, which verification then rejects, losing the consistent one (the
+    overlap floor keeps a pose GICP slid off the scene, which contradicts nothing because it
+    sees nothing, from winning); then, when GICP took both to the same pose, the one whose
+    coarse step kept more consistent correspondences (what verification counts); otherwise the
+    pose that leaves more source structure on the target. Ties keep the first. (A choice
+    between registrations, not verification: it holds whether or not the verification that
+    follows has a free-space rule.)"""
+    def contradicts(r: RegistrationResult) -> bool:
+        return r.free_space > rule.max_violation   # NaN (not measured): no
+
+    def consistent(r: RegistrationResult) -> bool:
+        return r.free_space <= rule.max_violation and r.inlier_ratio >= rule.min_inlier_ratio
+
+    if contradicts(first) and consistent(second):
+        return second
+    if contradicts(second) and consistent(first):
+        return first
     if same_pose(first.T, second.T, radius):
         return second if second.num_correspondence_inliers > first.num_correspondence_inliers else first
     return second if second.inlier_ratio > first.inlier_ratio else first

@@ -121,16 +121,17 @@ class VerificationConfig:
 #:   pair > 30 m apart); right loop poses go down to 0.263 (VLP-16 pairs 20 m apart).
 #:
 #: With both, 948 of the 955 correctly registered loop poses there pass and no wrong pose does.
-#: The rule asks nothing of the correspondences (``coarse_ok`` either way, as measured): GICP
-#: can land a pose right from a coarse step that could not fit, and free space judges the pose.
-#: It first also asked chi^2 of every pose; since 2026-12-25 a pose from a fitted coarse step
-#: passes without it (module docstring). On the same validation records that accepts 19 more
-#: right loop poses and no wrong one (the rule's wrong-pose region, violation <= 0.15 and ratio
-#: >= 0.31, holds no descriptor-stage pose there with or without chi^2: the one wrong pose in it
-#: of any stage of the records of worlds 150-174 and 250-254, an FPFH pose at 0.353 / 0.150 on
-#: VLP-16 world 254, came from no fit with chi^2 35 046), VLP-16 loops kept 110 -> 112 of 120 by the
-#: default cascade; on the records of worlds 250-254 (already spent on the rule's first form)
-#: 110 -> 117. Measured after the change on worlds 260-264 (docs/BENCHMARKS.md, "Free space").
+#: The rule asks nothing of the correspondence count, and of the fit (``coarse_ok``) only where
+#: chi^2 fails: GICP can land a pose right from a coarse step that could not fit (as measured),
+#: and free space judges the pose. It first asked chi^2 of every pose; since 2026-12-25 a pose
+#: from a fitted coarse step passes without it (module docstring). On the validation records
+#: (worlds 150-174) that accepts 19 more right loop poses and no wrong one: no descriptor-stage
+#: pose there lies in the rule's region (violation <= 0.15, ratio >= 0.31) with a wrong pose,
+#: with or without chi^2. (In the records of worlds 250-254 one does, an FPFH pose at 0.353 /
+#: 0.150 of VLP-16 world 254, from no fit and chi^2 35 046, so still rejected.) VLP-16 loops
+#: kept by the default cascade: 110 -> 112 of 120 on validation; 110 -> 117 on the records of
+#: worlds 250-254 (already spent on the rule's first form). Measured after the change, once, on
+#: held-out worlds 260-264 (docs/BENCHMARKS.md, "Free space").
 #:
 #: Not for the correlative search (``TUNED[CORRELATIVE]``): first it had the rule too, and on
 #: held-out worlds 250-254 (VLP-16, 170 wrong candidates) 4 of its wrong poses passed it. The
@@ -175,6 +176,8 @@ TUNED: dict[str, VerificationConfig] = {
     # accepted at the 0.45 first chosen on validation; docs/BENCHMARKS.md, "Registration
     # cascade"). Nor by the free-space rule: first shipped with it, on held-out worlds 250-254
     # it accepted 4 wrong VLP-16 poses of 170 wrong candidates (FREE_SPACE's comment).
+    # (Its coarse_ok is always True -- it fits no correspondences -- so a free-space rule given to
+    # it would never be held back by chi^2 either.)
     CORRELATIVE: VerificationConfig(min_inlier_ratio=float("inf"), max_gicp_error=290.0, min_correspondence_inliers=0),
 }
 
@@ -191,9 +194,9 @@ class Verdict:
 
     @property
     def reasons(self) -> tuple[str, ...]:
-        """Why the candidate was rejected (empty when accepted). With a free-space rule, a
-        registration whose inlier ratio, correspondences or chi^2 failed was also not
-        consistent enough with free space for the rule to accept it."""
+        """Why the candidate was rejected (empty when accepted). With a free-space rule, the
+        rule did not accept it either: its violation was too high or not measured, its overlap
+        below the rule's ratio, or neither chi^2 nor a fitted coarse step stood behind it."""
         if self.accepted:
             return ()
         out = []
