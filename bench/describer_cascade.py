@@ -179,7 +179,8 @@ def main() -> None:
                 v = verify(r, verification[n, True])
                 record["stages"][n] = dict(T=r.T, inlier_ratio=r.inlier_ratio, accepted=v.accepted,
                                            gicp_error_ok=v.gicp_error_ok, count=r.num_correspondence_inliers,
-                                           coarse_ok=r.coarse_ok, gicp_error=r.gicp_error, free_space=r.free_space)
+                                           coarse_ok=r.coarse_ok, gicp_error=r.gicp_error, free_space=r.free_space,
+                                           information=r.information)
             records.append(record)
             bar.update()
         bar.close()

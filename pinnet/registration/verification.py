@@ -34,10 +34,10 @@ beams passed through -- which overlap cannot see:
   dense close ones, yet a right pose of them contradicts nothing. It still needs the chi^2
   check OR a coarse step that fitted (the robust step found its minimal consistent set,
   ``RegistrationResult.coarse_ok``, whatever the count): chi^2 judges the coarse pose -- how far
-  GICP had to move it -- not the pose GICP reached, and on 16-beam pairs 20 m apart a fitted
-  coarse pose 1-2 m off is common, GICP lands it right, and chi^2 (93-1 060 there) rejected it;
-  free space and overlap judge the reached pose itself (:data:`FREE_SPACE`'s comment has the
-  measurements). A pose from no fit and far from it (chi^2 above the threshold) is not
+  GICP had to move it -- not the pose GICP reached: on 16-beam pairs 20 m apart GICP moved
+  fitted coarse poses of loops to the right pose and chi^2 (126-635 in the validation records)
+  rejected them, while free space and overlap judge the reached pose itself
+  (:data:`FREE_SPACE`'s comment has the measurements). A pose from no fit and far from it (chi^2 above the threshold) is not
   accepted: nothing but GICP's basin stands behind it.
 
 How the thresholds were chosen is in :data:`VerificationConfig`'s docstring.
