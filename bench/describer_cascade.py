@@ -205,7 +205,8 @@ def main() -> None:
               f"| {te[good].mean():.3f} / {re[good].mean():.3f} "
               f"| {acc[loop].mean():.1%} ({acc[loop].sum()}/{loop.sum()}) "
               f"| {1 - acc[wrong].mean():.1%} ({(~acc[wrong]).sum()}/{wrong.sum()}) "
-              f"| {1 - acc[hard].mean():.1%} | {1 - acc[apart].mean():.1%} | {harmless[label].sum()} | {(acc & ~ok).sum()} "
+              f"| {1 - acc[hard].mean():.1%} | {(1 - acc[apart].mean()) if apart.any() else float('nan'):.1%} "
+              f"| {harmless[label].sum()} | {(acc & ~ok).sum()} "
               f"| {(reached[loop] > 1).sum()} | {1e3 * np.median(sec[loop]):.0f} |", flush=True)
     default = harmless["PinNet, then FPFH, then correlative (default)"]
     if default.any():

@@ -134,7 +134,8 @@ def test_a_consistent_pose_gicp_moved_far_from_a_fitted_coarse_pose_is_accepted(
     few = replace(far, free_space=0.05, inlier_ratio=0.35, num_correspondence_inliers=3)   # a fit, whatever the count
     assert verify(few, strict).accepted and verify(few, strict).by_free_space
     v = verify(replace(far, free_space=0.2), strict)
-    assert not v.accepted and v.reasons == ("GICP error above threshold", "pose contradicts the free space the scans saw")
+    assert not v.accepted
+    assert v.reasons == ("GICP error above threshold", "pose contradicts the free space the scans saw")
 
 
 def test_a_registration_measures_free_space_at_the_pose_it_returns(room_pair):

@@ -75,9 +75,10 @@ __all__ = [
     "FreeSpaceRule", "GicpConfig",
     "GicpResult", "InformationCalibration", "MATCH_MODES", "MatchMode", "Matches", "PreparedCloud",
     "REAL_SENSOR_CALIBRATION", "RegistrationConfig", "RegistrationResult", "RobustConfig", "RobustFit",
-    "RobustMethod", "Stage", "UprightConfig", "Verdict", "VerificationConfig", "clique_fit", "coarse_align",
+    "RobustMethod", "Stage", "UprightConfig", "Verdict", "VerificationConfig", "accepted_by", "clique_fit",
+    "coarse_align",
     "coarse_from_matches", "correlative_register", "correlative_stage", "descriptor_distances",
     "descriptor_stage", "free_space_violation", "gicp_refine", "inlier_ratio", "inter_scan_distance", "kabsch", "kabsch_batch",
     "kabsch_covariance", "mahalanobis_sq", "match_descriptors", "prepare_cloud", "ransac", "refine", "register",
-    "register_cascade", "robust_fit", "se3_exp", "se3_log", "threshold_checks", "verify", "accepted_by",
+    "register_cascade", "robust_fit", "se3_exp", "se3_log", "threshold_checks", "verify",
 ]

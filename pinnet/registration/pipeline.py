@@ -124,7 +124,7 @@ def register(source: Description, target: Description, source_cloud: PreparedClo
 
 def better_of(first: RegistrationResult, second: RegistrationResult, radius: float,
               rule: FreeSpaceRule = FREE_SPACE) -> RegistrationResult:
-    """Of two refinements of one pair: a pose the free-space rule could accept (violation at
+    """Of two refinements of one pair: a pose in the free-space rule's region (violation at
     most ``rule.max_violation``, overlap at least ``rule.min_inlier_ratio``) wins over one that
     contradicts free space -- overlap alone can prefer a wrong pose that puts walls on walls and
     others in the street, which verification then rejects, losing the consistent one (the
@@ -132,8 +132,11 @@ def better_of(first: RegistrationResult, second: RegistrationResult, radius: flo
     sees nothing, from winning); then, when GICP took both to the same pose, the one whose
     coarse step kept more consistent correspondences (what verification counts); otherwise the
     pose that leaves more source structure on the target. Ties keep the first. (A choice
-    between registrations, not verification: it holds whether or not the verification that
-    follows has a free-space rule.)"""
+    between registrations, not verification: made whether or not the verification that
+    follows has a free-space rule. Detect-loops' engine and the map server register one
+    hypothesis, so it does not reach them. Over a chain of calls -- the correlative search's
+    peaks, a cascade's rejected stages -- an unmeasured pose, NaN, can make the outcome depend
+    on the order.)"""
     def contradicts(r: RegistrationResult) -> bool:
         return r.free_space > rule.max_violation   # NaN (not measured): no
 

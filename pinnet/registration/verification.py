@@ -34,11 +34,14 @@ beams passed through -- which overlap cannot see:
   dense close ones, yet a right pose of them contradicts nothing. It still needs the chi^2
   check OR a coarse step that fitted (the robust step found its minimal consistent set,
   ``RegistrationResult.coarse_ok``, whatever the count): chi^2 judges the coarse pose -- how far
-  GICP had to move it -- not the pose GICP reached: on 16-beam pairs 20 m apart GICP moved
-  fitted coarse poses of loops to the right pose and chi^2 (126-635 in the validation records)
-  rejected them, while free space and overlap judge the reached pose itself
-  (:data:`FREE_SPACE`'s comment has the measurements). A pose from no fit and far from it (chi^2 above the threshold) is not
-  accepted: nothing but GICP's basin stands behind it.
+  GICP had to move it -- not the pose GICP reached: on 16-beam pairs up to 20 m apart GICP
+  moved fitted coarse poses of loops to the right pose and chi^2 rejected them (126-756 for the
+  16 right loop poses of the validation records the path now accepts), while free space and
+  overlap judge the reached pose itself (:data:`FREE_SPACE`'s comment). A pose from no fit and
+  far from it is not accepted: nothing but GICP's basin stands behind it. ("A fit" is the robust
+  step's ``coarse_ok``; without a robust step -- the paper's plain SVD -- and for the
+  correlative search it is always True, so the path would not need chi^2 of them; neither is
+  given a rule.)
 
 How the thresholds were chosen is in :data:`VerificationConfig`'s docstring.
 """
@@ -125,13 +128,16 @@ class VerificationConfig:
 #: chi^2 fails: GICP can land a pose right from a coarse step that could not fit (as measured),
 #: and free space judges the pose. It first asked chi^2 of every pose; since 2026-12-25 a pose
 #: from a fitted coarse step passes without it (module docstring). On the validation records
-#: (worlds 150-174) that accepts 19 more right loop poses and no wrong one: no descriptor-stage
+#: (worlds 150-174) that accepts 19 more right poses -- 16 of loops, 3 of HDL-64 candidates > 30
+#: m apart that share the place (wrong rejected by that label 318 -> 315 of 358) -- and no wrong
+#: pose: no descriptor-stage
 #: pose there lies in the rule's region (violation <= 0.15, ratio >= 0.31) with a wrong pose,
 #: with or without chi^2. (In the records of worlds 250-254 one does, an FPFH pose at 0.353 /
 #: 0.150 of VLP-16 world 254, from no fit and chi^2 35 046, so still rejected.) VLP-16 loops
 #: kept by the default cascade: 110 -> 112 of 120 on validation; 110 -> 117 on the records of
-#: worlds 250-254 (already spent on the rule's first form). Measured after the change, once, on
-#: held-out worlds 260-264 (docs/BENCHMARKS.md, "Free space").
+#: worlds 250-254 (already spent on the rule's first form). Measured after the change on held-
+#: out worlds 260-264, twice (an earlier form of ``better_of``, then the final code; the same
+#: verdicts): docs/BENCHMARKS.md, "A fitted pose GICP moved far".
 #:
 #: Not for the correlative search (``TUNED[CORRELATIVE]``): first it had the rule too, and on
 #: held-out worlds 250-254 (VLP-16, 170 wrong candidates) 4 of its wrong poses passed it. The
@@ -190,7 +196,8 @@ class Verdict:
     coarse_ok: bool
     agreed_with: str | None = None   # accepted because this earlier stage found the same pose (cascade.py)
     free_space_ok: bool = True       # the pose broke no more free space than FreeSpaceRule.max_violation
-    by_free_space: bool = False      # accepted by the free-space rule where inlier ratio, correspondences or chi^2 failed
+    by_free_space: bool = False      # accepted by the free-space rule where inlier ratio, correspondences
+                                     # or chi^2 failed
 
     @property
     def reasons(self) -> tuple[str, ...]:
