@@ -130,9 +130,8 @@ class VerificationConfig:
 #: from a fitted coarse step passes without it (module docstring). On the validation records
 #: (worlds 150-174) that accepts 19 more right poses -- 16 of loops, 3 of HDL-64 candidates > 30
 #: m apart that share the place (wrong rejected by that label 318 -> 315 of 358) -- and no wrong
-#: pose: no descriptor-stage
-#: pose there lies in the rule's region (violation <= 0.15, ratio >= 0.31) with a wrong pose,
-#: with or without chi^2. (In the records of worlds 250-254 one does, an FPFH pose at 0.353 /
+#: pose: no descriptor-stage pose there lies in the rule's region (violation <= 0.15, ratio >=
+#: 0.31) with a wrong pose, with or without chi^2. (In the records of worlds 250-254 one does, an FPFH pose at 0.353 /
 #: 0.150 of VLP-16 world 254, from no fit and chi^2 35 046, so still rejected.) VLP-16 loops
 #: kept by the default cascade: 110 -> 112 of 120 on validation; 110 -> 117 on the records of
 #: worlds 250-254 (already spent on the rule's first form). Measured after the change on held-
