@@ -3,6 +3,7 @@
     .venv/bin/python bench/real_pair_probe.py --checkpoint runs/cpu-b/checkpoint.pt   # a training checkpoint
     .venv/bin/python bench/real_pair_probe.py --weights pinnet/weights/pinnet-cpu.pt    # shipped weights
     .venv/bin/python bench/real_pair_probe.py --untrained                               # the baseline
+    .venv/bin/python bench/real_pair_probe.py --weights pinnet/weights/pinnet-cpu.pt --as-given   # no yaw, no shift
 
 The real 32-beam pair in tests/data/small_gicp_pair (a sensor never trained on): the source
 is rotated by a random yaw (0-360 deg) and shifted by up to 5 m in the plane, both scans are
@@ -61,7 +62,11 @@ def main() -> None:
     p.add_argument("--pair", default=str(REPO / "tests" / "data" / "small_gicp_pair"))
     p.add_argument("--trials", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--as-given", action="store_true",
+                   help="one trial with the source as it is (no yaw, no shift): the issue's literal setting")
     a = p.parse_args()
+    if a.as_given:
+        a.trials = 1
     import torch
 
     net, what = load_net(a)
@@ -74,10 +79,10 @@ def main() -> None:
     ways = {"top-256 + plain SVD": 0, "mutual + clique + SVD (the engine's coarse step)": 0}
     errors: dict[str, list] = {k: [] for k in ways}
     for trial in range(a.trials):
-        yaw = rng.uniform(0, 2 * np.pi)
+        yaw = 0.0 if a.as_given else rng.uniform(0, 2 * np.pi)
         G = np.eye(4)
         G[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
-        G[:2, 3] = rng.uniform(-5, 5, 2)
+        G[:2, 3] = 0.0 if a.as_given else rng.uniform(-5, 5, 2)
         with torch.no_grad():
             d = net.describe(src @ G[:3, :3].T + G[:3, 3])
         m = match_descriptors(d.descriptors, b.descriptors, 256, "topk")
