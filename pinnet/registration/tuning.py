@@ -32,7 +32,7 @@ from .information import InformationCalibration
 from .pipeline import RegistrationConfig, coarse_align, refine, register
 from .se3 import invert, se3_log
 from .simulated import simulated_pairs
-from .verification import VerificationConfig, threshold_checks
+from .verification import VerificationConfig, accepted_by, threshold_checks
 
 STYLES = ("town", "campus", "industrial")
 RADII = (0.25, 0.5, 1.0)
@@ -166,9 +166,9 @@ def fit_calibration(R: dict[str, np.ndarray]) -> tuple[InformationCalibration, d
 
 def accepted(R: dict[str, np.ndarray], chi: np.ndarray, v: VerificationConfig, radius_index: int = 1) -> np.ndarray:
     """The verification decision of every record (``verify`` on the stored numbers)."""
-    inl, ok, coarse, _, _ = threshold_checks(R["inlier_ratios"][:, radius_index], chi, R["coarse_ok"],
-                                             R["n_corr_inliers"], v)   # no free space stored: the rule is not applied
-    return inl & ok & coarse
+    # no free space stored: the rule is not applied
+    return accepted_by(*threshold_checks(R["inlier_ratios"][:, radius_index], chi, R["coarse_ok"],
+                                         R["n_corr_inliers"], v))
 
 
 def wrongly_posed(R: dict[str, np.ndarray]) -> np.ndarray:
