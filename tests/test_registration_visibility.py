@@ -14,22 +14,25 @@ from pinnet.registration.cascade import AgreementConfig
 from pinnet.registration.correlative import correlative_register
 from pinnet.registration.pipeline import better_of
 from pinnet.registration.prior import refine_from_prior
-from pinnet.registration.verification import CORRELATIVE, FreeSpaceRule, accepted_by, threshold_checks
+from pinnet.registration.verification import CORRELATIVE, FreeSpaceRule, accepted_by, slide_ratio, threshold_checks
 from pinnet.registration.visibility import FreeSpaceConfig, free_space_violation, violation_fraction
 
 ROOM = np.array([[-10.0, 10.0], [-5.0, 5.0], [-1.5, 2.5]])   # x, y, z limits of a box room [m]
 PILLAR = (np.array([4.0, 2.0]), 0.6)                          # centre, radius of a round pillar
 
 
-def scan_room(sensor: np.ndarray, azimuths: tuple[float, float] = (0.0, 360.0)) -> np.ndarray:
-    """A spinning 32-beam scan of the room from ``sensor``, in the sensor's frame."""
+def scan_room(sensor: np.ndarray, azimuths: tuple[float, float] = (0.0, 360.0), box: np.ndarray = ROOM,
+              pillar: tuple[np.ndarray, float] | None = PILLAR) -> np.ndarray:
+    """A spinning 32-beam scan of a box (the room) from ``sensor``, in the sensor's frame."""
     az = np.radians(np.arange(*azimuths, 0.5))
     el = np.radians(np.linspace(-25.0, 15.0, 32))
     A, E = np.meshgrid(az, el)
     d = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
     with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.max((ROOM[None, :, :] - sensor[None, :, None]) / d[:, :, None], axis=2).min(axis=1)  # exit the box
-        c, r = PILLAR   # ray-cylinder intersection in xy, the nearer root
+        t = np.max((box[None, :, :] - sensor[None, :, None]) / d[:, :, None], axis=2).min(axis=1)  # exit the box
+        if pillar is None:
+            return d * t[:, None]
+        c, r = pillar   # ray-cylinder intersection in xy, the nearer root
         o = sensor[:2] - c
         a, b, cc = (d[:, :2] ** 2).sum(1), 2 * (d[:, :2] @ o), o @ o - r * r
         root = (-b - np.sqrt(b * b - 4 * a * cc)) / (2 * a)
@@ -152,6 +155,41 @@ def test_a_non_finite_pose_or_too_little_seen_is_not_measured(room_pair):
     assert counted < FreeSpaceConfig().min_counted and np.isnan(fraction)
 
 
+CORRIDOR = np.array([[-1000.0, 1000.0], [-1.5, 1.5], [-1.5, 2.5]])   # no end wall within any beam's reach
+
+
+@pytest.fixture(scope="module")
+def corridor_registration():
+    """A real registration of two scans 5 m apart along an endless corridor (GICP from the true pose)."""
+    at_source, at_target = np.array([3.0, 0.5, 0.0]), np.array([-2.0, -0.5, 0.0])
+    T = np.eye(4)
+    T[:3, 3] = at_source - at_target
+    scan = [prepare_cloud(scan_room(p, box=CORRIDOR, pillar=None)) for p in (at_source, at_target)]
+    return refine_from_prior(*scan, T)
+
+
+def test_a_corridor_leaves_a_pose_free_to_slide_along_it_and_a_room_does_not(room_registration,
+                                                                           corridor_registration):
+    room, corridor = slide_ratio(room_registration.information), slide_ratio(corridor_registration.information)
+    assert room < 1.5 and corridor > 3.0 * room
+    # a scalar calibration cancels out; a stack gives one ratio each
+    both = np.stack([room_registration.information, 7.0 * corridor_registration.information])
+    assert np.allclose(slide_ratio(both), [room, corridor])
+    assert np.isnan(slide_ratio(np.zeros((6, 6))))   # no information: not measured
+
+
+def test_free_space_accepts_only_a_pose_pinned_in_every_direction(room_registration, corridor_registration):
+    # a slide along a street breaks no free space: free space alone must not accept it
+    rule = FreeSpaceRule(max_violation=0.15, min_inlier_ratio=0.3, max_slide=2.0)
+    never = VerificationConfig(min_inlier_ratio=float("inf"), max_gicp_error=290.0, min_correspondence_inliers=0,
+                               free_space=rule)
+    for r, pinned in ((room_registration, True), (corridor_registration, False)):
+        r = replace(r, inlier_ratio=0.5, free_space=0.05, gicp_error=1.0, coarse_ok=True)
+        assert verify(r, never).accepted is pinned
+        assert verify(r, replace(never, free_space=replace(rule, max_slide=None))).accepted   # gate off
+        assert verify(r, replace(never, min_inlier_ratio=0.4)).accepted   # the stage's own checks: no gate
+
+
 def test_the_checks_work_elementwise_on_stored_records():
     rule = FreeSpaceRule(max_violation=0.15, min_inlier_ratio=0.3)
     cfg = VerificationConfig(min_inlier_ratio=0.5, max_gicp_error=10.0, min_correspondence_inliers=5, free_space=rule)
@@ -168,6 +206,13 @@ def test_the_checks_work_elementwise_on_stored_records():
     assert accepted_by(*checks).tolist() == [False, False, False, False, False]
     assert inl.tolist() == [True, False, False, True, False]   # each check as it stands
     assert free.tolist() == [True, True, False, False, True]    # NaN: not measured, not rejected
+    # a pose free to slide: not by free space alone (the second), but by the stage's own checks (the first)
+    gated = replace(cfg, free_space=replace(rule, max_slide=3.0))
+    slide = np.array([9.0, 9.0, 1.0, 1.0, 1.0])
+    checks = threshold_checks(ratio, np.ones(5), np.ones(5, bool), np.full(5, 9), gated, fs, slide)
+    assert accepted_by(*checks).tolist() == [True, False, False, False, False]
+    checks = threshold_checks(ratio, np.ones(5), np.ones(5, bool), np.full(5, 9), gated, fs, None)   # not stored
+    assert accepted_by(*checks).tolist() == [True, True, False, False, False]
 
 
 def test_the_correlative_search_is_not_accepted_by_free_space(room_registration):

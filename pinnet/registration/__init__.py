@@ -65,6 +65,7 @@ from pinnet.registration.verification import (
     Verdict,
     VerificationConfig,
     accepted_by,
+    slide_ratio,
     threshold_checks,
     verify,
 )
@@ -80,5 +81,5 @@ __all__ = [
     "coarse_from_matches", "correlative_register", "correlative_stage", "descriptor_distances",
     "descriptor_stage", "free_space_violation", "gicp_refine", "inlier_ratio", "inter_scan_distance", "kabsch", "kabsch_batch",
     "kabsch_covariance", "mahalanobis_sq", "match_descriptors", "prepare_cloud", "ransac", "refine", "register",
-    "register_cascade", "robust_fit", "se3_exp", "se3_log", "threshold_checks", "verify",
+    "register_cascade", "robust_fit", "se3_exp", "se3_log", "slide_ratio", "threshold_checks", "verify",
 ]

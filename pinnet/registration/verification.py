@@ -41,7 +41,11 @@ beams passed through -- which overlap cannot see:
   far from it is not accepted: nothing but GICP's basin stands behind it. ("A fit" is the robust
   step's ``coarse_ok``; without a robust step -- the paper's plain SVD -- and for the
   correlative search it is always True, so the path would not need chi^2 of them; neither is
-  given a rule.)
+  given a rule.) And the pose must be pinned in every direction (the rule's ``max_slide``,
+  :func:`slide_ratio`): free space cannot see a slide along a street or corridor -- walls
+  parallel to the slide stay on walls -- so a pose that the scene leaves free to slide one way
+  much more than any other is left to the stage's own three checks, whose correspondences do
+  see it.
 
 How the thresholds were chosen is in :data:`VerificationConfig`'s docstring.
 """
@@ -62,6 +66,7 @@ class FreeSpaceRule:
 
     max_violation: float        # reject above this violating fraction (RegistrationResult.free_space)
     min_inlier_ratio: float     # at or below it, accept from this structure inlier ratio up
+    max_slide: float | None = None   # and only a pose pinned in every direction (slide_ratio); None: any
 
 
 @dataclass(frozen=True)
@@ -146,7 +151,7 @@ class VerificationConfig:
 #: shift, so its wrong poses are the aliases that look most like the right one, free space
 #: included. The figures of the rule as it ships were then measured on worlds 255-259
 #: (docs/BENCHMARKS.md, "Free space").
-FREE_SPACE = FreeSpaceRule(max_violation=0.15, min_inlier_ratio=0.31)
+FREE_SPACE = FreeSpaceRule(max_violation=0.15, min_inlier_ratio=0.31, max_slide=5.0)
 
 #: The correspondence-free stage of a registration cascade (``correlative.py``): it counts no
 #: correspondences, so only its inlier ratio and chi^2 can verify it.
@@ -202,7 +207,8 @@ class Verdict:
     def reasons(self) -> tuple[str, ...]:
         """Why the candidate was rejected (empty when accepted). With a free-space rule, the
         rule did not accept it either: its violation was too high or not measured, its overlap
-        below the rule's ratio, or neither chi^2 nor a fitted coarse step stood behind it."""
+        below the rule's ratio, neither chi^2 nor a fitted coarse step stood behind it, or the
+        pose was free to slide (``max_slide``)."""
         if self.accepted:
             return ()
         out = []
@@ -217,14 +223,33 @@ class Verdict:
         return tuple(out)
 
 
+def slide_ratio(information) -> np.ndarray:
+    """How much more freely a pose could slide along its weakest direction than along the next:
+    ``sqrt(l1 / l2)`` of the two largest eigenvalues of the translation block of the covariance
+    (``information^-1``; its marginal, so rotation is free), for one (6, 6) information or a
+    stack of them. A scalar calibration (``information.py``) cancels out. Near 1 where the scene
+    pins the pose in every direction; large where it is a corridor for this pose -- a pose slid
+    along a street so that only the street's walls still overlap."""
+    info = np.asarray(information, np.float64)
+    try:
+        cov = np.linalg.inv(info)[..., 3:, 3:]
+        lam = np.linalg.eigvalsh(0.5 * (cov + np.swapaxes(cov, -1, -2)))
+    except np.linalg.LinAlgError:   # singular or not finite: not measured (NaN, never accepted by it)
+        return np.full(info.shape[:-2], np.nan)[()]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.sqrt(lam[..., -1] / lam[..., -2])
+
+
 def threshold_checks(inlier_ratio, gicp_error, coarse_ok, num_correspondence_inliers,
-                     config: VerificationConfig, free_space=None) -> tuple[np.ndarray, ...]:
+                     config: VerificationConfig, free_space=None, slide=None) -> tuple[np.ndarray, ...]:
     """The checks of the module docstring, elementwise over scalars or arrays (the tuning
     scores stored records with the same function ``verify`` uses): the inlier ratio, chi^2 and
     correspondence checks as they stand, then free space -- not contradicted (``free``), and
     consistent with enough overlap for the free-space rule to accept, with chi^2 or a fitted
     coarse step behind it (``free_path``); :func:`accepted_by` combines them.
-    ``free_space`` None or NaN: not measured, so neither rejected nor accepted by it."""
+    ``free_space`` None or NaN: not measured, so neither rejected nor accepted by it.
+    ``slide`` (:func:`slide_ratio` of the poses' information): held against the rule's
+    ``max_slide``; None: not measured, so not held against it (NaN: not accepted by the path)."""
     ratio = np.asarray(inlier_ratio, np.float64)
     inl = ratio >= config.min_inlier_ratio
     chi = np.asarray(gicp_error, np.float64) <= config.max_gicp_error   # NaN compares False: rejected
@@ -240,6 +265,8 @@ def threshold_checks(inlier_ratio, gicp_error, coarse_ok, num_correspondence_inl
         fs = np.asarray(free_space, np.float64)
         free = free & ~(fs > rule.max_violation)          # NaN compares False: not rejected
         free_path = free_path | ((fs <= rule.max_violation) & (ratio >= rule.min_inlier_ratio) & (chi | fitted))
+        if rule.max_slide is not None and slide is not None:
+            free_path = free_path & (np.asarray(slide, np.float64) <= rule.max_slide)
     return inl, chi, coarse, free, free_path
 
 
@@ -255,7 +282,7 @@ def verify(result: RegistrationResult, config: VerificationConfig = Verification
     gives the tuned ones with it."""
     inl, chi, coarse, free, free_path = (bool(x) for x in threshold_checks(
         result.inlier_ratio, result.gicp_error, result.coarse_ok, result.num_correspondence_inliers, config,
-        result.free_space))
+        result.free_space, slide_ratio(result.information)))
     accepted = bool(accepted_by(inl, chi, coarse, free, free_path))
     return Verdict(accepted, inl, chi, coarse, free_space_ok=free,
                    by_free_space=accepted and not (inl and coarse and chi))
