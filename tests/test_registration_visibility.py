@@ -176,9 +176,13 @@ def test_a_corridor_leaves_a_pose_free_to_slide_along_it_and_a_room_does_not(roo
     both = np.stack([room_registration.information, 7.0 * corridor_registration.information])
     assert np.allclose(slide_ratio(both), [room, corridor])
     assert np.isnan(slide_ratio(np.zeros((6, 6))))   # no information: not measured
+    # translation is the second block (rotation first, as small-gicp and gtsam order it)
+    turned_freely = np.diag([1e-4, 1e-4, 1e-4, 1.0, 4.0, 100.0])   # std 1, 0.5, 0.1 m
+    assert np.isclose(slide_ratio(turned_freely), 2.0)
+    assert np.allclose(slide_ratio(np.stack([turned_freely, np.zeros((6, 6))])), [2.0, np.nan], equal_nan=True)
 
 
-def test_free_space_accepts_only_a_pose_pinned_in_every_direction(room_registration, corridor_registration):
+def test_free_space_alone_does_not_accept_a_pose_free_to_slide_along_a_corridor(room_registration, corridor_registration):
     # a slide along a street breaks no free space: free space alone must not accept it
     rule = FreeSpaceRule(max_violation=0.15, min_inlier_ratio=0.3, max_slide=2.0)
     never = VerificationConfig(min_inlier_ratio=float("inf"), max_gicp_error=290.0, min_correspondence_inliers=0,

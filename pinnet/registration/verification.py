@@ -41,11 +41,10 @@ beams passed through -- which overlap cannot see:
   far from it is not accepted: nothing but GICP's basin stands behind it. ("A fit" is the robust
   step's ``coarse_ok``; without a robust step -- the paper's plain SVD -- and for the
   correlative search it is always True, so the path would not need chi^2 of them; neither is
-  given a rule.) And the pose must be pinned in every direction (the rule's ``max_slide``,
-  :func:`slide_ratio`): free space cannot see a slide along a street or corridor -- walls
-  parallel to the slide stay on walls -- so a pose that the scene leaves free to slide one way
-  much more than any other is left to the stage's own three checks, whose correspondences do
-  see it.
+  given a rule.) And the scene must not leave the pose much freer to slide one way than any
+  other (the rule's ``max_slide``, :func:`slide_ratio`): free space cannot see a slide along a
+  street or corridor -- walls parallel to the slide stay on walls -- so such a pose is left to
+  the stage's own three checks, whose correspondences do see it.
 
 How the thresholds were chosen is in :data:`VerificationConfig`'s docstring.
 """
@@ -66,7 +65,7 @@ class FreeSpaceRule:
 
     max_violation: float        # reject above this violating fraction (RegistrationResult.free_space)
     min_inlier_ratio: float     # at or below it, accept from this structure inlier ratio up
-    max_slide: float | None = None   # and only a pose pinned in every direction (slide_ratio); None: any
+    max_slide: float | None = None   # and no direction much freer to slide than the next (slide_ratio); None: any
 
 
 @dataclass(frozen=True)
@@ -143,14 +142,26 @@ class VerificationConfig:
 #: out worlds 260-264, twice (an earlier form of ``better_of``, then the final code; the same
 #: verdicts): docs/BENCHMARKS.md, "A fitted pose GICP moved far".
 #:
+#: ``max_slide = 5.0`` (since 2026-12-25; :func:`slide_ratio`): on held-out worlds 260-264 the
+#: path accepted an FPFH pose slid 2.79 m along a straight street (scans 38.8 m apart, no fit,
+#: chi^2 6.0, violation 0.03) -- its weakest translation direction, the slide's own, 7.35 times
+#: freer than the next. Chosen on the validation records of worlds 150-189 (``--records`` now
+#: holds the information matrices; VLP-16 160-174, HDL-64 150-159 + 170-174 and 175-189: 242
+#: right poses the path alone accepts, no wrong one in its region): 1.5 x the highest ratio of
+#: a right *loop* pose there (3.26, VLP-16; p99 2.63), room for scenes not simulated. Above it on
+#: validation: one right pose, of a candidate 38.8 m apart along a straight street (12.41) --
+#: the same configuration as the wrong one, right by luck, now left to its stage's own checks.
+#: Loops kept on validation unchanged (112 / 120, 208 / 208, 240 / 240). Held-out:
+#: docs/BENCHMARKS.md, "A pose free to slide, and fresh held-out worlds".
+#:
 #: Not for the correlative search (``TUNED[CORRELATIVE]``): first it had the rule too, and on
 #: held-out worlds 250-254 (VLP-16, 170 wrong candidates) 4 of its wrong poses passed it. The
 #: validation records had said as much, unheeded: the descriptor stages' consistent (violation
 #: <= 0.15) wrong poses reached ratios 0.234 (PinNet) and 0.068 (FPFH), well below 0.31, while
 #: the correlative search's reached 0.307 -- it picks the pose of most overlap over every yaw and
 #: shift, so its wrong poses are the aliases that look most like the right one, free space
-#: included. The figures of the rule as it ships were then measured on worlds 255-259
-#: (docs/BENCHMARKS.md, "Free space").
+#: included. The figures of the rule's violation and ratio as they ship were then measured on
+#: worlds 255-259 (docs/BENCHMARKS.md, "Free space").
 FREE_SPACE = FreeSpaceRule(max_violation=0.15, min_inlier_ratio=0.31, max_slide=5.0)
 
 #: The correspondence-free stage of a registration cascade (``correlative.py``): it counts no
@@ -235,7 +246,9 @@ def slide_ratio(information) -> np.ndarray:
         cov = np.linalg.inv(info)[..., 3:, 3:]
         lam = np.linalg.eigvalsh(0.5 * (cov + np.swapaxes(cov, -1, -2)))
     except np.linalg.LinAlgError:   # singular or not finite: not measured (NaN, never accepted by it)
-        return np.full(info.shape[:-2], np.nan)[()]
+        if info.ndim == 2:
+            return np.float64(np.nan)
+        return np.array([slide_ratio(i) for i in info.reshape(-1, 6, 6)]).reshape(info.shape[:-2])
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.sqrt(lam[..., -1] / lam[..., -2])
 
