@@ -53,6 +53,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable without installing
 
+from pinnet.batch.ahead import ahead  # noqa: E402
 from pinnet.datasets import load_scan  # noqa: E402
 from pinnet.describers import FPFHDescriber, fpfh_ransac_icp  # noqa: E402
 from pinnet.evaluation import registration_errors  # noqa: E402
@@ -253,13 +254,20 @@ def section_compare(sim_pairs, describer, cfg, title: str, pinnet=None, only_pin
 def cascade_row(sim_pairs, pinnet, fpfh, cfg, row) -> None:  # noqa: ANN001
     """register-pairs' default (``register_cascade``): PinNet, then FPFH, then the correlative
     search, each only for the pairs the stages before could not verify. A pair is described by
-    FPFH only when it reaches that stage, and the row's time counts that description too."""
+    FPFH only when it reaches that stage, and the row's time counts that description too. The
+    pair's two frames (PinNet description + dense cloud) are made as register-pairs makes them:
+    side by side, one torch thread each, when PinNet's ``frames_at_once`` > 1 (pinnet.batch.ahead)."""
+    side_by_side = pinnet.frames_at_once > 1
+
+    def frame(scan):  # noqa: ANN001, ANN202
+        return pinnet.describe(scan, side_by_side=side_by_side), prepare_cloud(scan, cfg.gicp.voxel)
+
     Ts, coarse, total = [], [], []
     for p in progress(sim_pairs, desc="cascade", unit="pair"):
         t0 = time.perf_counter()
-        ca, cb = prepare_cloud(p.source, cfg.gicp.voxel), prepare_cloud(p.target, cfg.gicp.voxel)
-        stages = [descriptor_stage(name, lambda d=d: (d.describe(p.source), d.describe(p.target)), ca, cb, cfg)
-                  for name, d in (("pinnet", pinnet), ("fpfh", fpfh))]
+        (da, ca), (db, cb) = (f.result() for _, f in ahead([p.source, p.target], frame, pinnet.frames_at_once))
+        stages = [descriptor_stage("pinnet", lambda: (da, db), ca, cb, cfg),
+                  descriptor_stage("fpfh", lambda: (fpfh.describe(p.source), fpfh.describe(p.target)), ca, cb, cfg)]
         c = register_cascade([*stages, correlative_stage(ca, cb, cfg)], cfg.inlier_radius)
         total.append(time.perf_counter() - t0)
         Ts.append(c.result.T)
@@ -335,7 +343,7 @@ def main() -> None:
              + f" ({len(sim)} pairs, worlds {_span(compare_seeds)}, "
              + f"distance median {np.median([p.distance for p in sim]):.1f} m, max {max(p.distance for p in sim):.1f} m)")
     print(f"# Registration benchmark ({len(sim)} simulated loop pairs from worlds {_span(compare_seeds)}; "
-          f"real pair {PAIR_DIR.name})")
+          f"real pair {PAIR_DIR.name}; OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', '(default)')})")
     if not args.only_compare:
         section_speed(real, sim, describer, cfg, args.reps, args.sensor)
         section_real_trials(real, describer, cfg, args.trials)

@@ -225,6 +225,9 @@ def _single_threaded_blas() -> None:
 
 _DESCRIBER_HELP = "pinnet (trained network; needs weights) or fpfh (handcrafted, always available)."
 _WEIGHTS_HELP = "PinNet checkpoint (default: PINNET_WEIGHTS or pinnet/weights/pinnet-cpu.pt)."
+_BATCH_THREADS_HELP = ("Describer threads. PinNet describes this many frames at once, one thread each, the next "
+                       "ones while a frame is registered (same output, faster than one frame on all threads); "
+                       "FPFH one frame on this many threads.")
 
 
 @app.command(epilog="Example: pinnet describe seq/velodyne/000042.bin --out 42.npz --describer fpfh")
@@ -281,7 +284,7 @@ def detect_loops(
                                           help="Pass every description through this wire codec file (pinnet "
                                                "fit-codec; 'default': PINNET_CODEC or the packaged one) first: "
                                                "loops from what a map server holds of compact keyframes."),
-    threads: int = typer.Option(2, "--threads", min=1, help="Threads for the describer."),
+    threads: int = typer.Option(2, "--threads", min=1, help=_BATCH_THREADS_HELP),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Loop-closure detection over the sequence folder SEQ (KITTI layout or a folder of scans; its
@@ -333,7 +336,7 @@ def register_pairs(
                                       "list. Not with --no-gicp (the checks come after GICP); the default is "
                                       "then dropped."),
     weights: Path | None = typer.Option(None, "--weights", help=_WEIGHTS_HELP),
-    threads: int = typer.Option(2, "--threads", min=1, help="Threads for the describer."),
+    threads: int = typer.Option(2, "--threads", min=1, help=_BATCH_THREADS_HELP),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Register frame pairs of the sequence folder SEQ (its pose file is never read): {"source",

@@ -92,6 +92,24 @@ def test_pinnet_weights_given_with_weights_run_the_engine(revisit_sequence, tmp_
             assert r.match is not None and r.match < r.query - EXCLUDE and np.isfinite(r.distance)
 
 
+@pytest.mark.timeout(180)
+def test_pinnet_frames_described_side_by_side_give_the_lines_of_one_at_a_time(revisit_sequence, tmp_path,
+                                                                               one_torch_thread):
+    from pinnet.model import PinNet, PinNetConfig
+
+    weights = PinNet.from_config(PinNetConfig.preset("tiny"), seed=0).save(tmp_path / "tiny.pt")
+    lines = {}
+    for threads in ("1", "2"):    # 2: the next frame is described while this one is queried and registered
+        out = tmp_path / f"loops{threads}.jsonl"
+        res = CliRunner().invoke(app, ["detect-loops", str(revisit_sequence.seq), "--out", str(out), "--weights",
+                                       str(weights), "--exclude", str(EXCLUDE), "--quiet", "--threads", threads])
+        assert res.exit_code == 0, res.output
+        lines[threads] = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [d["query"] for d in lines["2"]] == list(range(len(revisit_sequence.poses)))
+    assert lines["2"] == lines["1"]
+    assert any(d["T"] is not None for d in lines["2"])   # registration ran beside the descriptions
+
+
 def test_a_corrupt_scan_costs_only_its_own_frame(revisit_sequence, tmp_path):
     # a plain folder of .bin scans (the non-KITTI layout), frame 7 truncated
     folder = tmp_path / "scans"

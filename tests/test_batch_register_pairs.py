@@ -187,3 +187,23 @@ def test_a_bad_cli_fallback_list_fails_before_any_work(revisit_sequence, pair_fi
     res = _run(revisit_sequence.seq, pair_file, out, *extra)
     assert res.exit_code == 2 and message in res.output, res.output
     assert not out.exists()
+
+
+@pytest.mark.timeout(180)
+def test_pinnet_frames_made_side_by_side_give_the_lines_of_one_at_a_time(revisit_sequence, tmp_path, one_torch_thread):
+    from pinnet.model import PinNet, PinNetConfig
+
+    weights = PinNet.from_config(PinNetConfig.preset("tiny"), seed=0).save(tmp_path / "tiny.pt")
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text("5 6\n30 3\n6 7\n31 12\n7 8\n3 4\n")
+    lines = {}
+    for threads in ("1", "3"):    # 3: three frames described at once, one torch thread each
+        out = tmp_path / f"reg{threads}.jsonl"
+        res = CliRunner().invoke(app, ["register-pairs", str(revisit_sequence.seq), "--pairs", str(pairs), "--out",
+                                       str(out), "--describer", "pinnet", "--weights", str(weights), "--fallback",
+                                       "none", "--quiet", "--threads", threads])
+        assert res.exit_code == 0, res.output
+        lines[threads] = [{k: v for k, v in json.loads(line).items() if k != "time_ms"}
+                          for line in out.read_text().splitlines()]
+    assert [(d["source"], d["target"]) for d in lines["3"]] == [(5, 6), (30, 3), (6, 7), (31, 12), (7, 8), (3, 4)]
+    assert lines["3"] == lines["1"]

@@ -103,6 +103,27 @@ def test_describe_uses_the_configured_threads_and_restores_them(cfg, scan, monke
     assert seen == ([] if before == 2 else [2, before])
 
 
+def test_a_call_with_threads_uses_them_and_restores_the_configured_ones(cfg, scan, monkeypatch):
+    before = torch.get_num_threads()
+    net = PinNet.from_config(cfg.replace(num_threads=before + 1))
+    seen = []
+    monkeypatch.setattr(torch, "set_num_threads", lambda k: seen.append(k))
+    net.describe(scan[:2000], threads=before + 2)
+    assert seen == [before + 2, before]
+
+
+def test_scans_described_side_by_side_in_threads_match_one_at_a_time(cfg, town_scan):
+    from pinnet.batch.ahead import ahead
+
+    scans = [town_scan(k, seed=k)[:6000] for k in range(6)]
+    # A fresh eval-mode network (PinNet.load gives one): its embedding-grid cache is built concurrently.
+    net = PinNet.from_config(cfg, seed=0).eval()
+    together = [f.result() for _, f in ahead(scans, lambda s: net.describe(s, threads=1), workers=3)]
+    for s, t in zip(scans, together):
+        alone = net.describe(s, threads=1)
+        assert np.array_equal(alone.keypoints, t.keypoints) and np.array_equal(alone.descriptors, t.descriptors)
+
+
 def test_describe_leaves_a_training_network_in_training_mode(cfg, scan):
     net = PinNet.from_config(cfg).train()
     net.describe(scan)

@@ -43,10 +43,23 @@ class LocalDescriber:
     threads: int | None
     wire: KeyframeCodec | None = None   # descriptions go through this codec (module docstring)
 
-    def describe(self, points) -> Description:  # noqa: ANN001 - Describer protocol
+    @property
+    def frames_at_once(self) -> int:
+        """How many frames the batch tools describe at once (``pinnet.batch.ahead``): PinNet
+        ``threads`` scans side by side, each on one torch thread -- its many small kernels gain
+        little from a second thread, so on 2 cores two VLP-16 scans at once took about half the
+        time of one after the other on both threads (docs/BENCHMARKS.md, "Two scans at once");
+        FPFH one scan at a time on ``threads`` open3d threads."""
+        return max(1, self.threads or 1) if self.name == "pinnet" else 1
+
+    def describe(self, points, *, side_by_side: bool = False) -> Description:  # noqa: ANN001 - Describer protocol
+        """``side_by_side``: this call is one of :attr:`frames_at_once` running at once (PinNet
+        then uses one thread; its output does not depend on the thread count)."""
         if self.name == "fpfh" and self.threads is not None:
             with _open3d_threads(self.threads):
                 description = self.describer.describe(points)
+        elif side_by_side and self.name == "pinnet":
+            description = self.describer.describe(points, threads=1)
         else:
             description = self.describer.describe(points)   # PinNet scopes its torch threads itself
         return description if self.wire is None else self.wire.decode(self.wire.encode(description))

@@ -33,6 +33,10 @@ write one JSON line per query frame (DESIGN.md "Contracts"):
 * A frame whose scan cannot be read or described gets a line with ``match`` null and an
   ``error`` field (a warning goes to stderr) and the run goes on; evaluation counts it as a
   miss. The same for a registration that fails (``T`` null, ``error``).
+* With PinNet and ``threads`` = N > 1, N frames are described at once, one torch thread each,
+  the next ones while this one is queried and registered (:mod:`pinnet.batch.ahead`); the
+  lines are those of the one-at-a-time run. The summary's per-stage times then overlap:
+  ``wall_s`` is the throughput.
 
 No pose file is read (:func:`pinnet.batch.scans.open_scans`).
 """
@@ -49,6 +53,7 @@ from typing import Any
 
 import numpy as np
 
+from pinnet.batch.ahead import ahead
 from pinnet.batch.describers import LocalDescriber, make_describer
 from pinnet.batch.engine import EngineConfig, LoopEngine, TrackedLoop, unretrieved
 from pinnet.batch.jsonl import JsonLinesWriter, finite_or_none, transform_list
@@ -133,14 +138,22 @@ def _local(seq, out: Path, local: LocalDescriber, cfg: EngineConfig, progress: b
     matched = registered = accepted = 0
     last_loop: TrackedLoop | None = None   # the previous query's verified loop (loop tracking)
     bar = _bar(len(seq), progress, f"detect-loops ({local.name})")
+    at_once = getattr(local, "frames_at_once", 1)   # a describer of the caller's: one at a time
+    side_by_side = at_once > 1
+
+    def described(i: int):  # noqa: ANN202 - in a worker thread when frames are described side by side
+        with timer("load"):
+            scan = seq[i]
+        with timer("describe"):
+            return scan, local.describe(scan, side_by_side=True) if side_by_side else local.describe(scan)
+
+    # The next frames are described while this one is queried and registered (pinnet.batch.ahead).
+    upcoming = ahead(range(len(seq)), described, at_once)
     try:
         with JsonLinesWriter(out) as writer:
-            for i in range(len(seq)):
+            for i, result in upcoming:
                 try:
-                    with timer("load"):
-                        scan = seq[i]
-                    with timer("describe"):
-                        desc = local.describe(scan)
+                    scan, desc = result.result()
                 except ValueError as exc:        # a corrupt or empty scan: this frame only
                     _skip(writer, i, f"cannot describe: {exc}", bar)
                     continue
@@ -187,6 +200,7 @@ def _local(seq, out: Path, local: LocalDescriber, cfg: EngineConfig, progress: b
                 if bar is not None:
                     bar.update(1)
     finally:
+        upcoming.close()
         if bar is not None:
             bar.close()
     return _summary(out, local.name, len(seq), matched, registered, accepted, timer, t_start,

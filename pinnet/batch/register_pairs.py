@@ -32,7 +32,9 @@ detect-loops' engine leaves off) and write one JSON line per pair (DESIGN.md "Co
 * ``time_ms``: the registration of the pair (matching, robust SVD, GICP -- twice when the
   upright hypothesis runs, again for each later stage --, checks), not the
   description of its scans nor the preparation of their clouds -- a frame is described and
-  prepared once however many pairs use it (those costs are in the run summary).
+  prepared once however many pairs use it (those costs are in the run summary). With
+  PinNet and ``threads`` > 1, that many frames are described at once, one torch thread each
+  (``pinnet.batch.ahead``), the next ones while a pair is registered.
 
 No pose file is read.
 """
@@ -46,6 +48,7 @@ from typing import Any
 
 import numpy as np
 
+from pinnet.batch.ahead import ahead
 from pinnet.batch.describers import LocalDescriber, make_describer
 from pinnet.batch.jsonl import JsonLinesWriter, finite_or_none, transform_list
 from pinnet.batch.scans import open_scans, read_pairs
@@ -120,17 +123,26 @@ def register_pairs(sequence: str | PathLike[str], pairs: str | PathLike[str], ou
     for k, (i, j) in enumerate(todo):
         last_use[i] = last_use[j] = k
     frames: dict[int, _Frame] = {}
+    at_once = getattr(local, "frames_at_once", 1)   # a describer of the caller's: one at a time
+    side_by_side = at_once > 1
+
+    def made(index: int) -> _Frame:   # in a worker thread when frames are made side by side
+        with timer("load"):
+            scan = seq[index]
+        with timer("describe"):
+            desc = local.describe(scan, side_by_side=True) if side_by_side else local.describe(scan)
+        with timer("prepare"):
+            g = reg_cfg.gicp
+            cloud = prepare_cloud(scan, g.voxel, g.num_neighbors, g.num_threads)
+        return _Frame(scan if later else None, desc, cloud)   # the scan only for later describers
+
+    # Frames in the order pairs first need them, the next ones made while a pair is registered.
+    upcoming = ahead(dict.fromkeys(f for pair in todo for f in pair), made, at_once)
 
     def frame(index: int) -> _Frame:
-        if index not in frames:
-            with timer("load"):
-                scan = seq[index]
-            with timer("describe"):
-                desc = local.describe(scan)
-            with timer("prepare"):
-                g = reg_cfg.gicp
-                cloud = prepare_cloud(scan, g.voxel, g.num_neighbors, g.num_threads)
-            frames[index] = _Frame(scan if later else None, desc, cloud)   # the scan only for later describers
+        while index not in frames:
+            done, result = next(upcoming)
+            frames[done] = result.result()   # a frame that cannot be read fails the run, as before
         return frames[index]
 
     described_ms = 0.0   # later describers' descriptions made during this pair
@@ -195,6 +207,7 @@ def register_pairs(sequence: str | PathLike[str], pairs: str | PathLike[str], ou
                 if bar is not None:
                     bar.update(1)
     finally:
+        upcoming.close()
         if bar is not None:
             bar.close()
     return RegisterPairsSummary(str(out), len(todo), accepted, timer.summary(),

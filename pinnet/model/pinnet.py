@@ -9,7 +9,8 @@ geometric transformer, its checkpoint format and the ``describe`` inference API.
 ``forward`` takes one (already cropped) scan per call and is differentiable (the losses in
 pinnet.training.losses take the outputs of a source and a target scan). ``describe`` crops,
 runs in eval mode without gradients on ``num_threads`` torch threads (``PINNET_THREADS``
-overrides) and is deterministic: the same scan gives bit-identical output. Scenes smaller
+overrides; a ``threads`` argument for one call) and is deterministic: the same scan gives
+bit-identical output. It may be called from several threads at once on an eval-mode network. Scenes smaller
 than the training worlds are magnified before the network and mapped back to metres after it
 (``PinNetConfig.scene_scale``, scene_scale.py).
 """
@@ -254,12 +255,15 @@ class PinNet(nn.Module):
         scale = self.scene_scale(kept)
         return torch.from_numpy(crop_scan(kept if scale == 1.0 else kept / np.float32(scale), cfg.crop_radius)), scale
 
-    def describe_output(self, points: np.ndarray) -> PinNetOutput:
+    def describe_output(self, points: np.ndarray, *, threads: int | None = None) -> PinNetOutput:
         """``describe`` without the conversion to numpy (timings include ``preprocess``)."""
+        # Only a training network is switched (and back): an eval-mode one is left untouched,
+        # so calls in several threads at once cannot switch each other's mode mid-forward.
         was_training = self.training
-        self.eval()
+        if was_training:
+            self.eval()
         try:
-            with _torch_threads(self.threads()), torch.no_grad():
+            with _torch_threads(threads or self.threads()), torch.no_grad():
                 t = time.perf_counter()
                 xyz, scale = self.preprocess(points)
                 pre = (time.perf_counter() - t) * 1e3
@@ -269,11 +273,15 @@ class PinNet(nn.Module):
             out.timings_ms = {"preprocess": pre, **out.timings_ms, "total": pre + out.timings_ms["total"]}
             return out
         finally:
-            self.train(was_training)
+            if was_training:
+                self.train()
 
-    def describe(self, points: np.ndarray) -> Description:
-        """One scan (N, 3|4) numpy, sensor frame -> :class:`~pinnet.description.Description`."""
-        return self.describe_output(points).to_description()
+    def describe(self, points: np.ndarray, *, threads: int | None = None) -> Description:
+        """One scan (N, 3|4) numpy, sensor frame -> :class:`~pinnet.description.Description`.
+
+        ``threads`` overrides :meth:`threads` for this call (e.g. 1 in each of several threads
+        describing scans at once, pinnet.batch.ahead); the output does not depend on it."""
+        return self.describe_output(points, threads=threads).to_description()
 
     # ------------------------------------------------------------------------------------------
     @classmethod

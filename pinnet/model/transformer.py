@@ -89,8 +89,10 @@ class PlaneTransformer(nn.Module):
         self.embedding = GeometricEmbedding(cfg)
         self.layers = nn.ModuleList(GeometricSelfAttention(cfg) for _ in range(cfg.num_layers))
         self.out_proj = nn.Linear(cfg.model_dim, cfg.descriptor_dim)
-        self._cache_key: tuple | None = None
-        self._cache: list[Tensor] = []
+        # (key, per-layer grid keys) in one attribute: describe may run in several threads at
+        # once (pinnet.batch.ahead), and a key and a list set one after the other could be
+        # read half-updated.
+        self._grid_cache: tuple[tuple, list[Tensor]] | None = None
 
     def _grid_keys(self) -> list[Tensor]:
         cacheable = not (self.training or torch.is_grad_enabled())
@@ -98,13 +100,14 @@ class PlaneTransformer(nn.Module):
             params = [self.embedding.proj[s.name].weight for s in self.embedding.specs]
             params += [layer.r_proj.weight for layer in self.layers]
             key = tuple((id(p), p._version, p.device, p.dtype) for p in params)
-            if key == self._cache_key:
-                return self._cache
+            cached = self._grid_cache
+            if cached is not None and cached[0] == key:
+                return cached[1]
         grid = self.embedding.grid_features()
         keys = [layer.grid_keys(grid) for layer in self.layers]
         if cacheable:
-            self._cache_key, self._cache = key, [k.contiguous() for k in keys]
-            return self._cache
+            keys = [k.contiguous() for k in keys]
+            self._grid_cache = (key, keys)
         return keys
 
     def forward(self, features: Tensor, plan: TablePlan) -> Tensor:
