@@ -19,7 +19,8 @@ wrong candidates (> 30 m apart) accepted with a right pose -- scans that share t
 structure overlap is printed); "sharing no place": the wrong candidates whose true structure
 overlap is below any ratio verification accepts (``SHARED_PLACE``), which cannot pass at their
 true pose. The tuned thresholds include the free-space rule (``verification.FREE_SPACE``); two
-rows show the default without it. Time per candidate: the
+rows show the default without it, one with the challenge of a free-space acceptance by the
+later stages (``cascade.RivalConfig``, opt-in). Time per candidate: the
 description of both scans by every describer the candidate reached (each scan is described once and
 its time charged to every candidate that uses it, as if described for it) plus the registration(s),
 median over loops.
@@ -57,7 +58,7 @@ from pinnet.registration import (  # noqa: E402
     se3_exp,
     verify,
 )
-from pinnet.registration.cascade import AgreementConfig  # noqa: E402
+from pinnet.registration.cascade import AgreementConfig, RivalConfig  # noqa: E402
 from pinnet.registration.correlative import correlative_register  # noqa: E402
 from pinnet.registration.simulated import simulated_pairs  # noqa: E402
 from pinnet.registration.tuning import STYLES  # noqa: E402
@@ -76,6 +77,7 @@ ORDERS = {"PinNet": (("pinnet",), None, True), "FPFH": (("fpfh",), None, True),
           "PinNet, then FPFH": (("pinnet", "fpfh"), None, True), "FPFH, then PinNet": (("fpfh", "pinnet"), None, True),
           "PinNet, then correlative": (("pinnet", CORRELATIVE), None, True),
           "PinNet, then FPFH, then correlative (default)": (CASCADE, None, True),
+          "the default with the rival challenge (opt-in)": (CASCADE, None, True, RivalConfig()),
           "the default without the free-space rule": (CASCADE, None, False),
           "the default without the free-space rule, with agreement (opt-in)": (CASCADE, AgreementConfig(), False)}
 
@@ -160,9 +162,9 @@ def main() -> None:
                     done[name] = (r, time.perf_counter() - t)
                 return done[name][0]
 
-            for label, (order, agreement, free_space) in ORDERS.items():
+            for label, (order, agreement, free_space, *rival) in ORDERS.items():
                 stages = [Stage(n, lambda n=n: made(n), verification[n, free_space]) for n in order]
-                c = register_cascade(stages, cfg.inlier_radius, agreement)
+                c = register_cascade(stages, cfg.inlier_radius, agreement, *rival)   # rival: off unless given
                 seconds = sum(done[n][1] + (0.0 if n == CORRELATIVE else desc_s[n, a] + desc_s[n, b])
                               for n in c.tried)
                 re, te = registration_errors(c.result.T[None], T_gt[None])

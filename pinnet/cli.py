@@ -335,6 +335,12 @@ def register_pairs(
                                       "is left out of the "
                                       "list. Not with --no-gicp (the checks come after GICP); the default is "
                                       "then dropped."),
+    challenge: bool = typer.Option(False, "--challenge",
+                                   help="Register a pair whose pose was accepted on free space alone (too few "
+                                        "consistent correspondences) by the later stages too, and reject it when "
+                                        "one of them finds a different pose that explains the scans better (T "
+                                        "is then that pose). Safer, slower: about half of sparse 16-beam pairs "
+                                        "pay every stage."),
     weights: Path | None = typer.Option(None, "--weights", help=_WEIGHTS_HELP),
     threads: int = typer.Option(2, "--threads", min=1, help=_BATCH_THREADS_HELP),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
@@ -353,7 +359,7 @@ def register_pairs(
         cfg = RegisterPairsConfig(describer=describer, weights=None if weights is None else str(weights),
                                   threads=threads, gicp=not no_gicp,
                                   registration=RegistrationConfig(upright=None) if no_upright else RegistrationConfig(),
-                                  fallbacks=_fallback_stages(fallback, describer, no_gicp))
+                                  fallbacks=_fallback_stages(fallback, describer, no_gicp), challenge=challenge)
         summary = run(seq, pairs, out, cfg, progress=not quiet)
     except (DescriberUnavailable, DatasetError, ValueError) as exc:
         raise _batch_failure(exc) from None

@@ -207,3 +207,16 @@ def test_pinnet_frames_made_side_by_side_give_the_lines_of_one_at_a_time(revisit
                           for line in out.read_text().splitlines()]
     assert [(d["source"], d["target"]) for d in lines["3"]] == [(5, 6), (30, 3), (6, 7), (31, 12), (7, 8), (3, 4)]
     assert lines["3"] == lines["1"]
+
+
+@pytest.mark.timeout(120)
+def test_challenge_keeps_the_accepted_poses_of_pairs_no_later_stage_explains_better(revisit_sequence, pair_file,
+                                                                                    tmp_path):
+    lines = {}
+    for extra in ((), ("--challenge",)):
+        out = tmp_path / f"reg{len(extra)}.jsonl"
+        res = _run(revisit_sequence.seq, pair_file, out, *extra)
+        assert res.exit_code == 0, res.output
+        lines[extra] = [{k: v for k, v in json.loads(line).items() if k != "time_ms"}
+                        for line in out.read_text().splitlines()]
+    assert lines[("--challenge",)] == lines[()] and all(d["accepted"] for d in lines[()])

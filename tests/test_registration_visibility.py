@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from pinnet.registration import Stage, VerificationConfig, prepare_cloud, register_cascade, se3_exp, verify
-from pinnet.registration.cascade import AgreementConfig
+from pinnet.registration.cascade import AgreementConfig, RivalConfig
 from pinnet.registration.correlative import correlative_register
 from pinnet.registration.pipeline import better_of
 from pinnet.registration.prior import refine_from_prior
@@ -252,3 +252,76 @@ def test_of_two_poses_the_one_consistent_with_free_space_is_kept_over_more_overl
     slid_off = replace(consistent, T=se3_exp(np.array([0, 0, 0, 30.0, 0, 0])) @ room_registration.T,
                        inlier_ratio=0.0, free_space=0.0)
     assert better_of(slid_off, contradicting, 0.5) is contradicting
+
+
+# A stage whose own checks want 10 consistent correspondences, with the free-space rule: a fit of 4
+# is accepted on free space alone -- the weakest acceptance, which later stages may challenge.
+FEW_CORRESPONDENCES = VerificationConfig(min_inlier_ratio=0.36, max_gicp_error=290.0, min_correspondence_inliers=10,
+                                         free_space=FreeSpaceRule(max_violation=0.15, min_inlier_ratio=0.31))
+
+
+@pytest.fixture(scope="module")
+def weak_and_true(room_registration):
+    """A pose 4 m off accepted on free space alone (4 correspondences), and the true pose with
+    more structure on the target and less free space broken."""
+    weak = replace(room_registration, T=se3_exp(np.r_[0, 0, 0, 4.0, 0, 0]) @ room_registration.T, inlier_ratio=0.43,
+                   free_space=0.12, gicp_error=1.0, coarse_ok=True, num_correspondence_inliers=4)
+    true = replace(room_registration, inlier_ratio=0.56, free_space=0.05, gicp_error=1.0, coarse_ok=True,
+                   num_correspondence_inliers=4)
+    v = verify(weak, FEW_CORRESPONDENCES)
+    assert v.accepted and v.by_free_space
+    return weak, true
+
+
+def test_a_free_space_acceptance_a_later_stages_better_different_pose_contradicts_is_rejected(weak_and_true):
+    weak, true = weak_and_true
+    got = register_cascade([Stage("pinnet", lambda: weak, FEW_CORRESPONDENCES),
+                            Stage(CORRELATIVE, lambda: true, VerificationConfig.for_describer(CORRELATIVE))],
+                           rival=RivalConfig())
+    assert not got.verdict.accepted and got.verdict.ambiguous_with == "pinnet"
+    assert got.result is true and got.describer == CORRELATIVE and got.tried == ("pinnet", CORRELATIVE)
+    assert any("ambiguous" in reason for reason in got.verdict.reasons)
+
+
+def test_a_better_rival_its_own_checks_accept_outright_is_kept(weak_and_true):
+    weak, true = weak_and_true
+    outright = replace(true, num_correspondence_inliers=40)
+    got = register_cascade([Stage("pinnet", lambda: weak, FEW_CORRESPONDENCES),
+                            Stage("fpfh", lambda: outright, FEW_CORRESPONDENCES)], rival=RivalConfig())
+    assert got.verdict.accepted and not got.verdict.by_free_space and got.result is outright and got.describer == "fpfh"
+
+
+def test_a_rival_accepted_on_free_space_alone_too_leaves_the_pair_ambiguous(weak_and_true):
+    weak, true = weak_and_true
+    got = register_cascade([Stage("pinnet", lambda: weak, FEW_CORRESPONDENCES),
+                            Stage("fpfh", lambda: true, FEW_CORRESPONDENCES)], rival=RivalConfig())
+    assert verify(true, FEW_CORRESPONDENCES).by_free_space
+    assert not got.verdict.accepted and got.verdict.ambiguous_with == "pinnet" and got.result is true
+
+
+@pytest.mark.parametrize("later", ["same pose", "less overlap", "more free space broken", "not measured"])
+def test_a_free_space_acceptance_stands_when_no_later_pose_explains_the_scans_better(weak_and_true, later):
+    weak, true = weak_and_true
+    other = {"same pose": replace(true, T=weak.T), "less overlap": replace(true, inlier_ratio=0.45),
+             "more free space broken": replace(true, free_space=0.13),
+             "not measured": replace(true, free_space=float("nan"))}[later]
+    got = register_cascade([Stage("pinnet", lambda: weak, FEW_CORRESPONDENCES),
+                            Stage(CORRELATIVE, lambda: other, VerificationConfig.for_describer(CORRELATIVE))],
+                           rival=RivalConfig())
+    assert got.verdict.accepted and got.result is weak and got.tried == ("pinnet", CORRELATIVE)
+
+
+def test_only_a_free_space_acceptance_is_challenged_and_only_when_asked(weak_and_true):
+    weak, true = weak_and_true
+    calls = []
+
+    def later():
+        calls.append("later")
+        return true
+
+    outright = replace(weak, num_correspondence_inliers=40)   # the stage's own three checks accept it
+    for first, rival in ((outright, {"rival": RivalConfig()}), (weak, {})):   # {}: the default, off
+        got = register_cascade([Stage("pinnet", lambda first=first: first, FEW_CORRESPONDENCES),
+                                Stage(CORRELATIVE, later, VerificationConfig.for_describer(CORRELATIVE))], **rival)
+        assert got.verdict.accepted and got.result is first and got.tried == ("pinnet",)
+    assert calls == []

@@ -15,7 +15,9 @@ detect-loops' engine leaves off) and write one JSON line per pair (DESIGN.md "Co
   bird's-eye-view search (``pinnet.registration.correlative``) -- and the first pose its own
   stage's thresholds accept is kept, otherwise the best of the rejected ones
   (:func:`pinnet.registration.register_cascade`); ``describer`` names the stage that gave
-  ``T``. A frame is described by a later describer only when one of its pairs needs it. Why:
+  ``T``. With ``challenge`` (``--challenge``) a pose accepted on free space alone is
+  registered by the later stages too and given up for a different pose that explains the scans
+  better (``RivalConfig``). A frame is described by a later describer only when one of its pairs needs it. Why:
   the learned and the handcrafted descriptors fail on different pairs, and on sparse pairs far
   apart both can fail while the scans' layout from above still agrees (docs/BENCHMARKS.md,
   "Registration cascade").
@@ -62,7 +64,7 @@ from pinnet.registration import (
     inlier_ratio,
     prepare_cloud,
 )
-from pinnet.registration.cascade import correlative_stage, descriptor_stage, register_cascade
+from pinnet.registration.cascade import RivalConfig, correlative_stage, descriptor_stage, register_cascade
 from pinnet.registration.verification import CORRELATIVE
 
 __all__ = ["RegisterPairsConfig", "RegisterPairsSummary", "register_pairs"]
@@ -82,6 +84,10 @@ class RegisterPairsConfig:
     # names or "correlative" (module docstring; ``pinnet.registration.cascade``). Empty: the
     # first describer alone, as before 2026-12-24.
     fallbacks: tuple[str, ...] = ()
+    # Challenge a pose accepted on free space alone with the later stages' poses
+    # (``pinnet.registration.cascade.RivalConfig``; opt-in: about half of the 16-beam pairs
+    # then also pay every later stage).
+    challenge: bool = False
 
 
 @dataclass
@@ -180,7 +186,8 @@ def register_pairs(sequence: str | PathLike[str], pairs: str | PathLike[str], ou
                         else:
                             stages.append(descriptor_stage(name, lambda d=d: (described(src, d), described(tgt, d)),
                                                            src.cloud, tgt.cloud, reg_cfg))
-                    c = register_cascade(stages, reg_cfg.inlier_radius)
+                    rival = RivalConfig() if config.challenge else None
+                    c = register_cascade(stages, reg_cfg.inlier_radius, rival=rival)
                     T, ratio, chi2, ok = c.result.T, c.result.inlier_ratio, c.result.gicp_error, c.verdict.accepted
                     free_space = c.result.free_space
                     used = c.describer

@@ -19,6 +19,18 @@ the next one on the same prepared clouds, and so on:
   pose as an earlier stage's is accepted. Off because agreement is not independence: GICP
   carries two coarse poses into the same wrong basin often enough that on held-out sparse
   16-beam scans it accepted wrong poses (docs/BENCHMARKS.md, "Registration cascade");
+* optionally (``rival``, off by default), a pose accepted on free space alone
+  (``Verdict.by_free_space``: too few consistent correspondences, or chi^2 or the inlier ratio
+  failing, but overlap enough and no free space broken) -- the weakest acceptance -- is
+  challenged: the later stages register the pair too, and when one lands on a different pose
+  that explains the scans better (more source structure on the target by ``margin``, no more
+  free space broken) the pair is ambiguous. That rival is kept if its own stage's checks accept
+  it outright, otherwise the pair is rejected with the rival's pose as its ``T``. Why: on
+  held-out 16-beam worlds 275-279 two loop pairs were accepted this way 4.5-4.8 m off (fits of
+  4-5 correspondences) while the correlative search found the true pose with 0.56 of the
+  structure on the target against 0.43. Off because it costs: about half of the 16-beam loops
+  are accepted on free space alone, and each then also pays FPFH and the correlative search
+  (docs/BENCHMARKS.md, "A rival pose");
 * when none is accepted, the better of the rejected ones (:func:`pipeline.better_of`: one
   consistent with free space before one contradicting it; then the same pose -> more
   consistent correspondences, otherwise more source structure on the target), so a caller
@@ -97,21 +109,40 @@ class AgreementConfig:
     # ... and within the stages' RegistrationConfig.inlier_radius (0.5 m) of translation
 
 
+@dataclass(frozen=True)
+class RivalConfig:
+    """When a pose accepted on free space alone is challenged by the later stages' poses
+    (module docstring; opt-in)."""
+
+    # The rival's structure inlier ratio exceeds the accepted one's by this: "clearly more",
+    # not tuned -- on the validation records (describer_cascade.py --records, VLP-16 160-174)
+    # every margin from 0 to 0.15 gives the same verdicts; on worlds 275-279, where the two
+    # wrong poses were found, any from 0 to 0.10 catches both (their rivals had +0.12 and
+    # +0.14 of the structure).
+    margin: float = 0.05
+    translation: float = 1.0   # "a different pose": farther than this [m] from the accepted one ...
+    degrees: float = 5.0       # ... or turned more than this
+
+
 def register_cascade(stages: Sequence[Stage], inlier_radius: float = RegistrationConfig.inlier_radius,
-                     agreement: AgreementConfig | None = None) -> CascadeResult:
+                     agreement: AgreementConfig | None = None,
+                     rival: RivalConfig | None = None) -> CascadeResult:
     """Register a pair with each stage in turn until one is verified, or until a stage's pose
-    agrees with an earlier stage's (``agreement``; None: off) (module docstring);
+    agrees with an earlier stage's (``agreement``; None: off); a pose verified on free space
+    alone is challenged by the later stages (``rival``; None: off) (module docstring);
     ``inlier_radius`` as the stages' ``RegistrationConfig``."""
     if not stages:
         raise ValueError("a registration cascade needs at least one stage")
     best: CascadeResult | None = None
     earlier: list[tuple[str, RegistrationResult]] = []
     tried: list[str] = []
-    for stage in stages:
+    for k, stage in enumerate(stages):
         result = stage.register()
         verdict = verify(result, stage.verification)
         tried.append(stage.name)
         if verdict.accepted:
+            if rival is not None and verdict.by_free_space and k + 1 < len(stages):
+                return _challenged(CascadeResult(result, verdict, stage.name, ()), stages[k + 1:], tried, rival)
             return CascadeResult(result, verdict, stage.name, tuple(tried))
         # a stage that could not fit (coarse_ok False) refines a pose it did not find: no evidence;
         # a pose that contradicts free space is not made acceptable by another stage finding it
@@ -130,3 +161,29 @@ def register_cascade(stages: Sequence[Stage], inlier_radius: float = Registratio
             best = CascadeResult(result, verdict, stage.name, ())
     assert best is not None
     return CascadeResult(best.result, best.verdict, best.describer, tuple(tried))
+
+
+def _challenged(held: CascadeResult, later: Sequence[Stage], tried: list[str], rival: RivalConfig) -> CascadeResult:
+    """``held``, accepted on free space alone, against the later stages' poses (module docstring)."""
+    pose, challengers = held.result, []
+    for stage in later:
+        result = stage.register()
+        tried.append(stage.name)
+        if _rivals(result, pose, rival):
+            challengers.append((result, stage))
+    if not challengers:
+        return replace(held, tried=tuple(tried))
+    result, stage = max(challengers, key=lambda c: c[0].inlier_ratio)
+    verdict = verify(result, stage.verification)
+    if verdict.accepted and not verdict.by_free_space:
+        return CascadeResult(result, verdict, stage.name, tuple(tried))
+    return CascadeResult(result, replace(verdict, accepted=False, by_free_space=False, ambiguous_with=held.describer),
+                         stage.name, tuple(tried))
+
+
+def _rivals(result: RegistrationResult, pose: RegistrationResult, rival: RivalConfig) -> bool:
+    """A different pose with more structure on the target and no more free space broken."""
+    if not (result.free_space <= pose.free_space):   # NaN (not measured) compares False: no rival
+        return False
+    return (result.inlier_ratio >= pose.inlier_ratio + rival.margin
+            and not same_pose(pose.T, result.T, rival.translation, rival.degrees))

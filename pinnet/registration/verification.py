@@ -213,6 +213,8 @@ class Verdict:
     free_space_ok: bool = True       # the pose broke no more free space than FreeSpaceRule.max_violation
     by_free_space: bool = False      # accepted by the free-space rule where inlier ratio, correspondences
                                      # or chi^2 failed
+    ambiguous_with: str | None = None  # rejected: this better pose contradicts the one that stage
+                                       # accepted on free space alone (cascade.py, RivalConfig)
 
     @property
     def reasons(self) -> tuple[str, ...]:
@@ -231,6 +233,8 @@ class Verdict:
             out.append("too few consistent correspondences")
         if not self.free_space_ok:
             out.append("pose contradicts the free space the scans saw")
+        if self.ambiguous_with is not None:
+            out.append(f"ambiguous: {self.ambiguous_with} accepted a different pose, on free space alone")
         return tuple(out)
 
 
