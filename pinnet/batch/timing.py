@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 from collections import defaultdict
 from collections.abc import Iterator
@@ -13,10 +14,12 @@ __all__ = ["StageTimer"]
 
 
 class StageTimer:
-    """``with timer("describe"): ...`` adds one sample to that stage."""
+    """``with timer("describe"): ...`` adds one sample to that stage. Safe from several threads
+    (the batch tools time frames made side by side, ``pinnet.batch.ahead``)."""
 
     def __init__(self) -> None:
         self.samples: dict[str, list[float]] = defaultdict(list)
+        self._lock = threading.Lock()
 
     @contextmanager
     def __call__(self, stage: str) -> Iterator[None]:
@@ -24,10 +27,11 @@ class StageTimer:
         try:
             yield
         finally:
-            self.samples[stage].append((time.perf_counter() - t0) * 1e3)
+            self.add(stage, (time.perf_counter() - t0) * 1e3)
 
     def add(self, stage: str, ms: float) -> None:
-        self.samples[stage].append(float(ms))
+        with self._lock:
+            self.samples[stage].append(float(ms))
 
     def summary(self) -> dict[str, dict[str, float]]:
         """stage -> {"median", "mean", "p90", "total", "count"} in ms."""
