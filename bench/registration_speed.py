@@ -54,6 +54,7 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable without installing
 
 from pinnet.batch.ahead import ahead  # noqa: E402
+from pinnet.batch.describers import side_by_side  # noqa: E402
 from pinnet.datasets import load_scan  # noqa: E402
 from pinnet.describers import FPFHDescriber, fpfh_ransac_icp  # noqa: E402
 from pinnet.evaluation import registration_errors  # noqa: E402
@@ -257,15 +258,15 @@ def cascade_row(sim_pairs, pinnet, fpfh, cfg, row) -> None:  # noqa: ANN001
     FPFH only when it reaches that stage, and the row's time counts that description too. The
     pair's two frames (PinNet description + dense cloud) are made as register-pairs makes them:
     side by side, one torch thread each, when PinNet's ``frames_at_once`` > 1 (pinnet.batch.ahead)."""
-    side_by_side = pinnet.frames_at_once > 1
+    at_once, describe = side_by_side(pinnet)
 
     def frame(scan):  # noqa: ANN001, ANN202
-        return pinnet.describe(scan, side_by_side=side_by_side), prepare_cloud(scan, cfg.gicp.voxel)
+        return describe(scan), prepare_cloud(scan, cfg.gicp.voxel)
 
     Ts, coarse, total = [], [], []
     for p in progress(sim_pairs, desc="cascade", unit="pair"):
         t0 = time.perf_counter()
-        (da, ca), (db, cb) = (f.result() for _, f in ahead([p.source, p.target], frame, pinnet.frames_at_once))
+        (da, ca), (db, cb) = (f.result() for _, f in ahead([p.source, p.target], frame, at_once))
         stages = [descriptor_stage("pinnet", lambda: (da, db), ca, cb, cfg),
                   descriptor_stage("fpfh", lambda: (fpfh.describe(p.source), fpfh.describe(p.target)), ca, cb, cfg)]
         c = register_cascade([*stages, correlative_stage(ca, cb, cfg)], cfg.inlier_radius)

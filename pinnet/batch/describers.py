@@ -10,7 +10,7 @@ either way)."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from os import PathLike
@@ -63,6 +63,16 @@ class LocalDescriber:
         else:
             description = self.describer.describe(points)   # PinNet scopes its torch threads itself
         return description if self.wire is None else self.wire.decode(self.wire.encode(description))
+
+
+def side_by_side(describer) -> tuple[int, Callable[..., Description]]:  # noqa: ANN001
+    """(how many frames a batch tool describes at once, the call that describes one of them)
+    (``LocalDescriber.frames_at_once``); a describer of the caller's without that attribute
+    runs one frame at a time through its own ``describe``."""
+    at_once = getattr(describer, "frames_at_once", 1)
+    if at_once > 1:
+        return at_once, lambda points: describer.describe(points, side_by_side=True)
+    return 1, describer.describe
 
 
 def make_describer(name: str, weights: str | PathLike[str] | None = None, threads: int | None = None,

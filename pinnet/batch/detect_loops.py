@@ -54,7 +54,7 @@ from typing import Any
 import numpy as np
 
 from pinnet.batch.ahead import ahead
-from pinnet.batch.describers import LocalDescriber, make_describer
+from pinnet.batch.describers import LocalDescriber, make_describer, side_by_side
 from pinnet.batch.engine import EngineConfig, LoopEngine, TrackedLoop, unretrieved
 from pinnet.batch.jsonl import JsonLinesWriter, finite_or_none, transform_list
 from pinnet.batch.scans import open_scans
@@ -138,14 +138,13 @@ def _local(seq, out: Path, local: LocalDescriber, cfg: EngineConfig, progress: b
     matched = registered = accepted = 0
     last_loop: TrackedLoop | None = None   # the previous query's verified loop (loop tracking)
     bar = _bar(len(seq), progress, f"detect-loops ({local.name})")
-    at_once = getattr(local, "frames_at_once", 1)   # a describer of the caller's: one at a time
-    side_by_side = at_once > 1
+    at_once, describe = side_by_side(local)
 
     def described(i: int):  # noqa: ANN202 - in a worker thread when frames are described side by side
         with timer("load"):
             scan = seq[i]
         with timer("describe"):
-            return scan, local.describe(scan, side_by_side=True) if side_by_side else local.describe(scan)
+            return scan, describe(scan)
 
     # The next frames are described while this one is queried and registered (pinnet.batch.ahead).
     upcoming = ahead(range(len(seq)), described, at_once)

@@ -51,7 +51,7 @@ from typing import Any
 import numpy as np
 
 from pinnet.batch.ahead import ahead
-from pinnet.batch.describers import LocalDescriber, make_describer
+from pinnet.batch.describers import LocalDescriber, make_describer, side_by_side
 from pinnet.batch.jsonl import JsonLinesWriter, finite_or_none, transform_list
 from pinnet.batch.scans import open_scans, read_pairs
 from pinnet.batch.timing import StageTimer
@@ -129,14 +129,13 @@ def register_pairs(sequence: str | PathLike[str], pairs: str | PathLike[str], ou
     for k, (i, j) in enumerate(todo):
         last_use[i] = last_use[j] = k
     frames: dict[int, _Frame] = {}
-    at_once = getattr(local, "frames_at_once", 1)   # a describer of the caller's: one at a time
-    side_by_side = at_once > 1
+    at_once, describe = side_by_side(local)
 
     def made(index: int) -> _Frame:   # in a worker thread when frames are made side by side
         with timer("load"):
             scan = seq[index]
         with timer("describe"):
-            desc = local.describe(scan, side_by_side=True) if side_by_side else local.describe(scan)
+            desc = describe(scan)
         with timer("prepare"):
             g = reg_cfg.gicp
             cloud = prepare_cloud(scan, g.voxel, g.num_neighbors, g.num_threads)
