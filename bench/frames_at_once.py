@@ -15,9 +15,10 @@ The OpenMP wait policy is fixed when torch loads, so run once per policy. About 
 
 ``--peer`` also times the open3d FPFH + RANSAC + ICP peer on the same scans taken as pairs,
 before PinNet has run in the process and after (does PinNet's idle thread pool slow the peer in
-a same-process comparison?). Two runs per policy on 12 VLP-16 pairs (2026-12-25): default 330
--> 413 and 335 -> 297 ms, ``OMP_WAIT_POLICY=PASSIVE`` 305 -> 308 and 307 -> 367 ms: no effect
-beyond this machine's noise either way, and the peer no slower with PASSIVE.
+a same-process comparison?). 2026-12-25, 12 VLP-16 pairs: this script once per policy, default
+335 -> 297 ms and ``OMP_WAIT_POLICY=PASSIVE`` 307 -> 367 ms; an earlier throwaway script on 12
+other pairs of the same worlds, 330 -> 413 and 305 -> 308 ms. No effect beyond this machine's
+noise either way, and the peer no slower with PASSIVE.
 """
 
 from __future__ import annotations

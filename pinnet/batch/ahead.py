@@ -44,11 +44,10 @@ def ahead(items: Iterable[T], fn: Callable[[T], R], workers: int) -> Iterator[tu
         for item in items:
             yield item, _done(fn, item)
         return
-    it = iter(items)
     pending: deque[tuple[T, Future]] = deque()
     with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="ahead") as pool:
         try:
-            for item in it:
+            for item in items:
                 pending.append((item, pool.submit(fn, item)))
                 if len(pending) > workers:
                     item0, future = pending.popleft()
