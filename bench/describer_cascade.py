@@ -19,8 +19,9 @@ wrong candidates (> 30 m apart) accepted with a right pose -- scans that share t
 structure overlap is printed); "sharing no place": the wrong candidates whose true structure
 overlap is below any ratio verification accepts (``SHARED_PLACE``), which cannot pass at their
 true pose. The tuned thresholds include the free-space rule (``verification.FREE_SPACE``); two
-rows show the default without it, one with the challenge of a free-space acceptance by the
-later stages (``cascade.RivalConfig``, opt-in). Time per candidate: the
+rows show the cascade without it. The default challenges a free-space acceptance by the
+correlative search (``cascade.RivalConfig``); one row without the challenge, one with every
+later stage challenging. Time per candidate: the
 description of both scans by every describer the candidate reached (each scan is described once and
 its time charged to every candidate that uses it, as if described for it) plus the registration(s),
 median over loops.
@@ -76,10 +77,13 @@ ORDERS = {"PinNet": (("pinnet",), None, True), "FPFH": (("fpfh",), None, True),
           "correlative search": ((CORRELATIVE,), None, True),
           "PinNet, then FPFH": (("pinnet", "fpfh"), None, True), "FPFH, then PinNet": (("fpfh", "pinnet"), None, True),
           "PinNet, then correlative": (("pinnet", CORRELATIVE), None, True),
-          "PinNet, then FPFH, then correlative (default)": (CASCADE, None, True),
-          "the default with the rival challenge (opt-in)": (CASCADE, None, True, RivalConfig()),
-          "the default without the free-space rule": (CASCADE, None, False),
-          "the default without the free-space rule, with agreement (opt-in)": (CASCADE, AgreementConfig(), False)}
+          "PinNet, then FPFH, then correlative, unchallenged": (CASCADE, None, True),
+          "PinNet, then FPFH, then correlative, with the rival challenge (default)": (CASCADE, None, True,
+                                                                                     RivalConfig()),
+          "the challenge by every later stage": (CASCADE, None, True, RivalConfig(challengers=None)),
+          "the cascade without the free-space rule": (CASCADE, None, False),
+          "the cascade without the free-space rule, with agreement (opt-in)": (CASCADE, AgreementConfig(), False)}
+DEFAULT = "PinNet, then FPFH, then correlative, with the rival challenge (default)"
 
 
 def world_candidates(seed: int, args, rng: np.random.Generator) -> tuple[dict, list]:  # noqa: ANN001
@@ -210,7 +214,7 @@ def main() -> None:
               f"| {1 - acc[hard].mean():.1%} | {(1 - acc[apart].mean()) if apart.any() else float('nan'):.1%} "
               f"| {harmless[label].sum()} | {(acc & ~ok).sum()} "
               f"| {(reached[loop] > 1).sum()} | {1e3 * np.median(sec[loop]):.0f} |", flush=True)
-    default = harmless["PinNet, then FPFH, then correlative (default)"]
+    default = harmless[DEFAULT]
     if default.any():
         print(f"\nWrong candidates (> 30 m apart) the default accepted at their true pose share structure: at the "
               f"true pose {np.median(true_overlap[default]):.2f} of the source's structure lies on the target "

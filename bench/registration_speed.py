@@ -77,7 +77,7 @@ from pinnet.registration import (  # noqa: E402
     se3_exp,
     verify,
 )
-from pinnet.registration.cascade import correlative_stage, descriptor_stage  # noqa: E402
+from pinnet.registration.cascade import RivalConfig, correlative_stage, descriptor_stage  # noqa: E402
 from pinnet.registration.simulated import ScanPair, simulated_pairs  # noqa: E402
 from pinnet.registration.tuning import STYLES, collect_world, rates, stack_records  # noqa: E402
 
@@ -254,7 +254,8 @@ def section_compare(sim_pairs, describer, cfg, title: str, pinnet=None, only_pin
 
 def cascade_row(sim_pairs, pinnet, fpfh, cfg, row) -> None:  # noqa: ANN001
     """register-pairs' default (``register_cascade``): PinNet, then FPFH, then the correlative
-    search, each only for the pairs the stages before could not verify. A pair is described by
+    search, each only for the pairs the stages before could not verify, and a pose accepted on
+    free space alone challenged by the correlative search (``RivalConfig``). A pair is described by
     FPFH only when it reaches that stage, and the row's time counts that description too. The
     pair's two frames (PinNet description + dense cloud) are made as register-pairs makes them:
     side by side, one torch thread each, when PinNet's ``frames_at_once`` > 1 (pinnet.batch.ahead)."""
@@ -269,7 +270,7 @@ def cascade_row(sim_pairs, pinnet, fpfh, cfg, row) -> None:  # noqa: ANN001
         (da, ca), (db, cb) = (f.result() for _, f in ahead([p.source, p.target], frame, at_once))
         stages = [descriptor_stage("pinnet", lambda: (da, db), ca, cb, cfg),
                   descriptor_stage("fpfh", lambda: (fpfh.describe(p.source), fpfh.describe(p.target)), ca, cb, cfg)]
-        c = register_cascade([*stages, correlative_stage(ca, cb, cfg)], cfg.inlier_radius)
+        c = register_cascade([*stages, correlative_stage(ca, cb, cfg)], cfg.inlier_radius, rival=RivalConfig())
         total.append(time.perf_counter() - t0)
         Ts.append(c.result.T)
         coarse.append(c.result.T_coarse)

@@ -335,12 +335,12 @@ def register_pairs(
                                       "is left out of the "
                                       "list. Not with --no-gicp (the checks come after GICP); the default is "
                                       "then dropped."),
-    challenge: bool = typer.Option(False, "--challenge",
+    challenge: bool = typer.Option(True, "--challenge/--no-challenge",
                                    help="Register a pair whose pose was accepted on free space alone (too few "
-                                        "consistent correspondences) by the later stages too, and reject it when "
-                                        "one of them finds a different pose that explains the scans better (T "
-                                        "is then that pose). Safer, slower: about half of sparse 16-beam pairs "
-                                        "pay every stage."),
+                                        "consistent correspondences) by the correlative search too, and reject "
+                                        "it when that finds a different pose that explains the scans better (T "
+                                        "is then that pose). --no-challenge: faster, less safe (about half of "
+                                        "sparse 16-beam pairs pay the search, ~0.3 s)."),
     weights: Path | None = typer.Option(None, "--weights", help=_WEIGHTS_HELP),
     threads: int = typer.Option(2, "--threads", min=1, help=_BATCH_THREADS_HELP),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),

@@ -210,13 +210,13 @@ def test_pinnet_frames_made_side_by_side_give_the_lines_of_one_at_a_time(revisit
 
 
 @pytest.mark.timeout(120)
-def test_challenge_keeps_the_accepted_poses_of_pairs_no_later_stage_explains_better(revisit_sequence, pair_file,
-                                                                                    tmp_path):
+def test_the_challenge_keeps_the_accepted_poses_of_pairs_no_other_pose_explains_better(revisit_sequence, pair_file,
+                                                                                       tmp_path):
     lines = {}
-    for extra in ((), ("--challenge",)):
+    for extra in (("--no-challenge",), ()):   # (): the default, challenged
         out = tmp_path / f"reg{len(extra)}.jsonl"
         res = _run(revisit_sequence.seq, pair_file, out, *extra)
         assert res.exit_code == 0, res.output
         lines[extra] = [{k: v for k, v in json.loads(line).items() if k != "time_ms"}
                         for line in out.read_text().splitlines()]
-    assert lines[("--challenge",)] == lines[()] and all(d["accepted"] for d in lines[()])
+    assert lines[()] == lines[("--no-challenge",)] and all(d["accepted"] for d in lines[()])

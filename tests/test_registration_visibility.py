@@ -283,18 +283,37 @@ def test_a_free_space_acceptance_a_later_stages_better_different_pose_contradict
     assert any("ambiguous" in reason for reason in got.verdict.reasons)
 
 
+def test_by_default_only_the_correlative_search_challenges_and_a_describer_in_between_is_not_run(weak_and_true):
+    weak, true = weak_and_true
+    calls = []
+
+    def fpfh():
+        calls.append("fpfh")
+        return true
+
+    got = register_cascade([Stage("pinnet", lambda: weak, FEW_CORRESPONDENCES), Stage("fpfh", fpfh, FEW_CORRESPONDENCES),
+                            Stage(CORRELATIVE, lambda: true, VerificationConfig.for_describer(CORRELATIVE))],
+                           rival=RivalConfig())
+    assert calls == [] and got.tried == ("pinnet", CORRELATIVE)
+    assert not got.verdict.accepted and got.verdict.ambiguous_with == "pinnet" and got.result is true
+
+
+# Every later stage challenges, a describer's stage too (whose own checks may accept the rival).
+EVERY_LATER_STAGE = RivalConfig(challengers=None)
+
+
 def test_a_better_rival_its_own_checks_accept_outright_is_kept(weak_and_true):
     weak, true = weak_and_true
     outright = replace(true, num_correspondence_inliers=40)
     got = register_cascade([Stage("pinnet", lambda: weak, FEW_CORRESPONDENCES),
-                            Stage("fpfh", lambda: outright, FEW_CORRESPONDENCES)], rival=RivalConfig())
+                            Stage("fpfh", lambda: outright, FEW_CORRESPONDENCES)], rival=EVERY_LATER_STAGE)
     assert got.verdict.accepted and not got.verdict.by_free_space and got.result is outright and got.describer == "fpfh"
 
 
 def test_a_rival_accepted_on_free_space_alone_too_leaves_the_pair_ambiguous(weak_and_true):
     weak, true = weak_and_true
     got = register_cascade([Stage("pinnet", lambda: weak, FEW_CORRESPONDENCES),
-                            Stage("fpfh", lambda: true, FEW_CORRESPONDENCES)], rival=RivalConfig())
+                            Stage("fpfh", lambda: true, FEW_CORRESPONDENCES)], rival=EVERY_LATER_STAGE)
     assert verify(true, FEW_CORRESPONDENCES).by_free_space
     assert not got.verdict.accepted and got.verdict.ambiguous_with == "pinnet" and got.result is true
 

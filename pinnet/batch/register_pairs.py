@@ -15,9 +15,10 @@ detect-loops' engine leaves off) and write one JSON line per pair (DESIGN.md "Co
   bird's-eye-view search (``pinnet.registration.correlative``) -- and the first pose its own
   stage's thresholds accept is kept, otherwise the best of the rejected ones
   (:func:`pinnet.registration.register_cascade`); ``describer`` names the stage that gave
-  ``T``. With ``challenge`` (``--challenge``) a pose accepted on free space alone is
-  registered by the later stages too and given up for a different pose that explains the scans
-  better (``RivalConfig``). A frame is described by a later describer only when one of its pairs needs it. Why:
+  ``T``. With ``challenge`` (the default; ``--no-challenge`` turns it off) a pose accepted on
+  free space alone is registered by the correlative search too and given up for a different
+  pose that explains the scans better (``RivalConfig``): on held-out 16-beam worlds it caught
+  each wrong pose the cascade had accepted, and lost no right one. A frame is described by a later describer only when one of its pairs needs it. Why:
   the learned and the handcrafted descriptors fail on different pairs, and on sparse pairs far
   apart both can fail while the scans' layout from above still agrees (docs/BENCHMARKS.md,
   "Registration cascade").
@@ -84,10 +85,10 @@ class RegisterPairsConfig:
     # names or "correlative" (module docstring; ``pinnet.registration.cascade``). Empty: the
     # first describer alone, as before 2026-12-24.
     fallbacks: tuple[str, ...] = ()
-    # Challenge a pose accepted on free space alone with the later stages' poses
-    # (``pinnet.registration.cascade.RivalConfig``; opt-in: about half of the 16-beam pairs
-    # then also pay every later stage).
-    challenge: bool = False
+    # Challenge a pose accepted on free space alone with the correlative search's pose
+    # (``pinnet.registration.cascade.RivalConfig``; about half of the 16-beam pairs then also
+    # pay that search, ~0.3 s; it needs the correlative stage among ``fallbacks``).
+    challenge: bool = True
 
 
 @dataclass

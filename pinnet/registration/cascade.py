@@ -22,14 +22,15 @@ the next one on the same prepared clouds, and so on:
 * optionally (``rival``, off by default), a pose accepted on free space alone
   (``Verdict.by_free_space``: too few consistent correspondences, or chi^2 or the inlier ratio
   failing, but overlap enough and no free space broken) -- the weakest acceptance -- is
-  challenged: the later stages register the pair too, and when one lands on a different pose
+  challenged: the later stages (``RivalConfig.challengers``: by default the correlative search
+  alone) register the pair too, and when one lands on a different pose
   that explains the scans better (more source structure on the target by ``margin``, no more
   free space broken) the pair is ambiguous. That rival is kept if its own stage's checks accept
   it outright, otherwise the pair is rejected with the rival's pose as its ``T``. Why: on
   held-out 16-beam worlds 275-279 two loop pairs were accepted this way 4.5-4.8 m off (fits of
   4-5 correspondences) while the correlative search found the true pose with 0.56 of the
   structure on the target against 0.43. Off because it costs: about half of the 16-beam loops
-  are accepted on free space alone, and each then also pays FPFH and the correlative search
+  are accepted on free space alone, and each then also pays the correlative search
   (docs/BENCHMARKS.md, "A rival pose");
 * when none is accepted, the better of the rejected ones (:func:`pipeline.better_of`: one
   consistent with free space before one contradicting it; then the same pose -> more
@@ -122,6 +123,12 @@ class RivalConfig:
     margin: float = 0.05
     translation: float = 1.0   # "a different pose": farther than this [m] from the accepted one ...
     degrees: float = 5.0       # ... or turned more than this
+    # The later stages that challenge (None: every one). The correlative search alone: on the
+    # records of worlds 160-174 (validation), 250-254, 275-279 and 280-284 (VLP-16, 1 260
+    # candidates, 277 challenged) it gives the verdicts of every later stage challenging -- each
+    # caught wrong pose was caught by its pose -- and spares a PinNet acceptance FPFH's
+    # description and registration (docs/BENCHMARKS.md, "A rival pose").
+    challengers: tuple[str, ...] | None = (CORRELATIVE,)
 
 
 def register_cascade(stages: Sequence[Stage], inlier_radius: float = RegistrationConfig.inlier_radius,
@@ -167,6 +174,8 @@ def _challenged(held: CascadeResult, later: Sequence[Stage], tried: list[str], r
     """``held``, accepted on free space alone, against the later stages' poses (module docstring)."""
     pose, challengers = held.result, []
     for stage in later:
+        if rival.challengers is not None and stage.name not in rival.challengers:
+            continue
         result = stage.register()
         tried.append(stage.name)
         if _rivals(result, pose, rival):
