@@ -1,5 +1,6 @@
 """The correlative bird's-eye-view search registers a pair from its clouds alone, whatever
-the yaw between them; its own overlap never verifies it (it is what the search maximises)."""
+the yaw between them; its own overlap never verifies it (it is what the search maximises) --
+what does is in test_registration_corroboration.py."""
 
 from __future__ import annotations
 
