@@ -61,7 +61,6 @@ from pinnet.registration import (  # noqa: E402
 )
 from pinnet.registration.cascade import AgreementConfig, RivalConfig  # noqa: E402
 from pinnet.registration.correlative import correlative_register  # noqa: E402
-from pinnet.registration.corroboration import corroborated  # noqa: E402
 from pinnet.registration.simulated import simulated_pairs  # noqa: E402
 from pinnet.registration.tuning import STYLES  # noqa: E402
 from pinnet.registration.verification import CORRELATIVE, FREE_SPACE, TUNED  # noqa: E402
@@ -161,8 +160,7 @@ def main() -> None:
                 if name not in done:
                     t = time.perf_counter()
                     if name == CORRELATIVE:
-                        r = corroborated(correlative_register(clouds[a], clouds[b], cfg),   # by PinNet's keypoints
-                                         desc["pinnet", a].keypoints, desc["pinnet", b].keypoints)
+                        r = correlative_register(clouds[a], clouds[b], cfg)
                     else:
                         r = register(desc[name, a], desc[name, b], clouds[a], clouds[b], cfg)
                     done[name] = (r, time.perf_counter() - t)
@@ -188,8 +186,7 @@ def main() -> None:
                 record["stages"][n] = dict(T=r.T, inlier_ratio=r.inlier_ratio, accepted=v.accepted,
                                            gicp_error_ok=v.gicp_error_ok, count=r.num_correspondence_inliers,
                                            coarse_ok=r.coarse_ok, gicp_error=r.gicp_error, free_space=r.free_space,
-                                           information=r.information, keypoint_overlap=r.keypoint_overlap,
-                                           runner_up_ratio=r.runner_up_ratio)
+                                           information=r.information)
             records.append(record)
             bar.update()
         bar.close()

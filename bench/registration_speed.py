@@ -270,8 +270,7 @@ def cascade_row(sim_pairs, pinnet, fpfh, cfg, row) -> None:  # noqa: ANN001
         (da, ca), (db, cb) = (f.result() for _, f in ahead([p.source, p.target], frame, at_once))
         stages = [descriptor_stage("pinnet", lambda: (da, db), ca, cb, cfg),
                   descriptor_stage("fpfh", lambda: (fpfh.describe(p.source), fpfh.describe(p.target)), ca, cb, cfg)]
-        c = register_cascade([*stages, correlative_stage(ca, cb, cfg, keypoints=lambda: (da.keypoints, db.keypoints))],
-                             cfg.inlier_radius, rival=RivalConfig())
+        c = register_cascade([*stages, correlative_stage(ca, cb, cfg)], cfg.inlier_radius, rival=RivalConfig())
         total.append(time.perf_counter() - t0)
         Ts.append(c.result.T)
         coarse.append(c.result.T_coarse)

@@ -27,35 +27,6 @@ def small_gicp_pair_dir() -> Path:
     return TEST_DATA / "small_gicp_pair"
 
 
-ROOM = ((-10.0, 10.0), (-5.0, 5.0), (-1.5, 2.5))   # x, y, z limits of a box room [m]
-PILLAR = ((4.0, 2.0), 0.6)                          # centre, radius of a round pillar
-
-
-def scan_room(sensor, azimuths: tuple[float, float] = (0.0, 360.0), box=None, pillar="default"):
-    """A spinning 32-beam scan of a box room (``ROOM`` when None; x, y, z limits) with a round
-    pillar (``PILLAR`` by default; None: none) from ``sensor``, in the sensor's frame: ray-traced,
-    so free space is what the beams saw."""
-    import numpy as np
-
-    sensor, box = np.asarray(sensor, float), np.asarray(ROOM if box is None else box, float)
-    pillar = (np.array(PILLAR[0]), PILLAR[1]) if isinstance(pillar, str) else pillar
-    az = np.radians(np.arange(*azimuths, 0.5))
-    el = np.radians(np.linspace(-25.0, 15.0, 32))
-    A, E = np.meshgrid(az, el)
-    d = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.max((box[None, :, :] - sensor[None, :, None]) / d[:, :, None], axis=2).min(axis=1)  # exit the box
-        if pillar is None:
-            return d * t[:, None]
-        c, r = pillar   # ray-cylinder intersection in xy, the nearer root
-        o = sensor[:2] - c
-        a, b, cc = (d[:, :2] ** 2).sum(1), 2 * (d[:, :2] @ o), o @ o - r * r
-        root = (-b - np.sqrt(b * b - 4 * a * cc)) / (2 * a)
-    hit = np.isfinite(root) & (root > 0)
-    t = np.where(hit, np.minimum(t, root), t)
-    return d * t[:, None]
-
-
 def random_yaw_offset(rng, max_shift: float = 5.0):
     """A random yaw in [0, 360) deg and a horizontal-ish shift of up to max_shift metres (4 x 4)."""
     import numpy as np

@@ -1,6 +1,5 @@
 """The correlative bird's-eye-view search registers a pair from its clouds alone, whatever
-the yaw between them; its own overlap never verifies it (it is what the search maximises) --
-what does is in test_registration_corroboration.py."""
+the yaw between them; its own overlap never verifies it (it is what the search maximises)."""
 
 from __future__ import annotations
 

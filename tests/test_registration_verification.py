@@ -135,16 +135,15 @@ def test_thresholds_are_typed_and_documented():
 def test_each_describer_gets_its_own_tuned_thresholds():
     from mapserver.loops import LoopConfig
     from pinnet.batch.engine import EngineConfig, LoopEngine
-    from pinnet.registration.verification import CORRELATIVE, CORRELATIVE_RULE, FREE_SPACE, TUNED
+    from pinnet.registration.verification import CORRELATIVE, FREE_SPACE, TUNED
 
     assert VerificationConfig.for_describer("fpfh") == VerificationConfig(free_space=FREE_SPACE)
     assert VerificationConfig.for_describer("pinnet") != VerificationConfig.for_describer("fpfh")   # its weights
     assert VerificationConfig.for_describer("a-describer-nobody-tuned") == TUNED["fpfh"]
     for name, tuned in TUNED.items():
         assert VerificationConfig.for_describer(name) == tuned
-        # the describers' registrations may be accepted by free space; the correlative search's
-        # only when keypoints corroborate it and no second pose comes close (its own rule)
-        assert tuned.free_space == (CORRELATIVE_RULE if name == CORRELATIVE else FREE_SPACE)
+        # the describers' registrations may be accepted by free space; the correlative search's not
+        assert tuned.free_space == (None if name == CORRELATIVE else FREE_SPACE)
         # detect-loops' engine and the map server leave the free-space rule off (not measured there)
         loops = LoopConfig.for_describer(name) if name in ("fpfh", "pinnet") else None
         if loops is not None:

@@ -16,7 +16,30 @@ from pinnet.registration.pipeline import better_of
 from pinnet.registration.prior import refine_from_prior
 from pinnet.registration.verification import CORRELATIVE, FreeSpaceRule, accepted_by, slide_ratio, threshold_checks
 from pinnet.registration.visibility import FreeSpaceConfig, free_space_violation, violation_fraction
-from conftest import scan_room
+
+ROOM = np.array([[-10.0, 10.0], [-5.0, 5.0], [-1.5, 2.5]])   # x, y, z limits of a box room [m]
+PILLAR = (np.array([4.0, 2.0]), 0.6)                          # centre, radius of a round pillar
+
+
+def scan_room(sensor: np.ndarray, azimuths: tuple[float, float] = (0.0, 360.0), box: np.ndarray = ROOM,
+              pillar: tuple[np.ndarray, float] | None = PILLAR) -> np.ndarray:
+    """A spinning 32-beam scan of a box (the room) from ``sensor``, in the sensor's frame."""
+    az = np.radians(np.arange(*azimuths, 0.5))
+    el = np.radians(np.linspace(-25.0, 15.0, 32))
+    A, E = np.meshgrid(az, el)
+    d = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.max((box[None, :, :] - sensor[None, :, None]) / d[:, :, None], axis=2).min(axis=1)  # exit the box
+        if pillar is None:
+            return d * t[:, None]
+        c, r = pillar   # ray-cylinder intersection in xy, the nearer root
+        o = sensor[:2] - c
+        a, b, cc = (d[:, :2] ** 2).sum(1), 2 * (d[:, :2] @ o), o @ o - r * r
+        root = (-b - np.sqrt(b * b - 4 * a * cc)) / (2 * a)
+    hit = np.isfinite(root) & (root > 0)
+    t = np.where(hit, np.minimum(t, root), t)
+    return d * t[:, None]
+
 
 @pytest.fixture(scope="module")
 def room_pair():

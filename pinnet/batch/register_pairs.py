@@ -163,17 +163,6 @@ def register_pairs(sequence: str | PathLike[str], pairs: str | PathLike[str], ou
             described_ms += ms
         return f.later[d.name]
 
-    pinnet = next((d for name, d in later if name == "pinnet"), None)
-
-    def pinnet_keypoints(src: _Frame, tgt: _Frame):  # noqa: ANN202
-        """What corroborates a correlative pose (``pinnet.registration.corroboration``): the
-        pair's PinNet keypoints, when PinNet is one of the stages (None: not measured)."""
-        if local.name == "pinnet":
-            return lambda: (src.description.keypoints, tgt.description.keypoints)
-        if pinnet is not None:
-            return lambda: (described(src, pinnet).keypoints, described(tgt, pinnet).keypoints)
-        return None
-
     verification = config.verification or VerificationConfig.for_describer(local.name)
     accepted = 0
     bar = None
@@ -193,8 +182,7 @@ def register_pairs(sequence: str | PathLike[str], pairs: str | PathLike[str], ou
                                                src.cloud, tgt.cloud, reg_cfg, verification)]
                     for name, d in later:
                         if d is None:
-                            stages.append(correlative_stage(src.cloud, tgt.cloud, reg_cfg,
-                                                            keypoints=pinnet_keypoints(src, tgt)))
+                            stages.append(correlative_stage(src.cloud, tgt.cloud, reg_cfg))
                         else:
                             stages.append(descriptor_stage(name, lambda d=d: (described(src, d), described(tgt, d)),
                                                            src.cloud, tgt.cloud, reg_cfg))

@@ -10,14 +10,11 @@ the next one on the same prepared clouds, and so on:
   (:meth:`VerificationConfig.for_describer`: describers keep different numbers of keypoints
   and consistent correspondences, and the correlative search counts none, so each is judged
   by the thresholds chosen for it);
-* the correlative search's own overlap does not verify it: the search maximises overlap over
+* the correlative search's own overlap never verifies it: the search maximises overlap over
   every yaw and shift, so in repetitive or corridor-like scenes a wrong pose can overlap as
-  much as a right one -- and FREE_SPACE alone does not either (its wrong poses are the aliases
-  most like the right one, free space included). Its pose is accepted by its own free-space
-  rule (``verification.CORRELATIVE_RULE``), which also asks PinNet's keypoints to corroborate
-  it (``corroboration.py``; ``correlative_stage(..., keypoints=)``, without which it is never
-  accepted) and no second pose the search found to explain the scans nearly as well.
-  Otherwise its pose is what a pair gets when no stage verifies one (below);
+  much as a right one -- and not by the free-space rule either (``verification.FREE_SPACE``:
+  its wrong poses are the aliases most like the right one, free space included). Its pose is
+  what a pair gets when no stage verifies one (below);
 * optionally (``agreement``, off by default), a rejected registration that lands on the same
   pose as an earlier stage's is accepted. Off because agreement is not independence: GICP
   carries two coarse poses into the same wrong basin often enough that on held-out sparse
@@ -49,12 +46,9 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
-import numpy as np
-
 from pinnet.description import Description
 
 from .correlative import CorrelativeConfig, correlative_register
-from .corroboration import corroborated
 from .gicp import PreparedCloud
 from .pipeline import RegistrationConfig, better_of, register, same_pose
 from .results import RegistrationResult
@@ -83,18 +77,11 @@ def descriptor_stage(name: str, describe: Callable[[], tuple[Description, Descri
 
 def correlative_stage(source_cloud: PreparedCloud, target_cloud: PreparedCloud,
                       config: RegistrationConfig = RegistrationConfig(),
-                      search: CorrelativeConfig = CorrelativeConfig(),
-                      keypoints: Callable[[], tuple[np.ndarray, np.ndarray]] | None = None) -> Stage:
+                      search: CorrelativeConfig = CorrelativeConfig()) -> Stage:
     """The correspondence-free stage (``correlative.py``), verified by
-    ``VerificationConfig.for_describer("correlative")``. ``keypoints`` gives the pair's
-    (source, target) PinNet keypoints when the pair reaches the stage, for the corroboration
-    that rule asks of the pose (``corroboration.py``); None: not measured, so its pose is never
-    accepted (the stage then only gives a pair no describer verified a likelier ``T``)."""
-    def run() -> RegistrationResult:
-        result = correlative_register(source_cloud, target_cloud, config, search)
-        return result if keypoints is None else corroborated(result, *keypoints())
-
-    return Stage(CORRELATIVE, run, VerificationConfig.for_describer(CORRELATIVE))
+    ``VerificationConfig.for_describer("correlative")``."""
+    return Stage(CORRELATIVE, lambda: correlative_register(source_cloud, target_cloud, config, search),
+                 VerificationConfig.for_describer(CORRELATIVE))
 
 
 @dataclass(frozen=True)

@@ -16,27 +16,19 @@ Why: on sparse 16-beam pairs far apart both describers' correspondences can all 
 It assumes upright sensors (ground robots; roll and pitch are left to GICP), as the upright
 hypothesis does, and a scene with vertical structure. It costs ~0.2-0.4 s per pair on one
 core, so the cascade tries it last (``cascade.py``).
-
-Its result also says how well a *second* pose explains the scans (``runner_up_ratio``): the
-best of the other refinements -- the other yaw peaks, and the best yaw's best shift more than
-``alias_radius`` from the best one (a street or a row of trees repeats along itself) -- that
-does not contradict free space. Verification asks the pose to beat it by a margin
-(``verification.CORRELATIVE_RULE``): in a room that repeats under a half turn, or where the
-search slid a pose along scans that overlap, two poses explain the layout almost equally.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
 from .gicp import PreparedCloud
 from .matching import Matches
-from .pipeline import CoarseAlignment, RegistrationConfig, better_of, refine, same_pose
+from .pipeline import CoarseAlignment, RegistrationConfig, better_of, refine
 from .results import RegistrationResult
 from .robust import RobustFit
-from .verification import FREE_SPACE
 
 
 @dataclass(frozen=True)
@@ -47,9 +39,6 @@ class CorrelativeConfig:
     fine_step: float = 1.0         # deg, refined grid within +- one coarse step of a peak
     hypotheses: int = 3            # coarse peaks refined (and GICP'd), best first
     separation: float = 20.0       # deg, peaks closer in yaw than this count as one
-    # m: the best peak's yaw is also refined at its best shift this far from the best one (0:
-    # not), and a pose this far (or separation / 2 turned) is "another pose" (runner_up_ratio)
-    alias_radius: float = 2.0
     # 1-sigma of the coarse pose, for the chi^2 of the GICP correction: a cell in x / y, the
     # fine yaw step, and the tilt / height a level hypothesis ignores.
     sigma_xy: float = 0.5
@@ -62,37 +51,20 @@ def correlative_register(source_cloud: PreparedCloud, target_cloud: PreparedClou
                          config: RegistrationConfig = RegistrationConfig(),
                          search: CorrelativeConfig = CorrelativeConfig()) -> RegistrationResult:
     """Register a pair from its clouds alone (module docstring). The result counts no
-    correspondences (``num_correspondences`` = 0, ``descriptor_distance`` NaN) and carries
-    ``runner_up_ratio`` (:func:`_runner_up`)."""
+    correspondences (``num_correspondences`` = 0, ``descriptor_distance`` NaN)."""
     src_xy, tgt_xy = _structure_xy(source_cloud), _structure_xy(target_cloud)
     grid = _Grid(search.cell, search.extent)
     target_f = np.fft.rfft2(grid.dilated(grid.raster(tgt_xy)), grid.padded)
     coarse = [_best_shift(src_xy, target_f, grid, y) for y in np.radians(np.arange(0.0, 360.0, search.yaw_step))]
-    fine = np.radians(np.arange(-search.yaw_step + search.fine_step, search.yaw_step, search.fine_step))
-    refined: list[RegistrationResult] = []
-    for k, peak in enumerate(_separated_peaks(coarse, search.hypotheses, np.radians(search.separation))):
-        _, yaw, tx, ty = max((_best_shift(src_xy, target_f, grid, peak[1] + d) for d in fine), key=lambda p: p[0])
-        refined.append(refine(_coarse_alignment(yaw, tx, ty, search), source_cloud, target_cloud, config))
-        if k == 0 and search.alias_radius > 0:
-            # the best peak's own yaw at its best shift elsewhere: the alias a street or a row of
-            # trees makes, which the yaw-separated peaks cannot be
-            alias = _alias_shift(src_xy, target_f, grid, yaw, (tx, ty), search.alias_radius)
-            if alias is not None:
-                refined.append(refine(_coarse_alignment(yaw, *alias, search), source_cloud, target_cloud, config))
-    result = refined[0]
-    for other in refined[1:]:
-        result = better_of(result, other, config.inlier_radius)
-    return replace(result, runner_up_ratio=_runner_up(result, refined, search))
-
-
-def _runner_up(best: RegistrationResult, refined: list[RegistrationResult], search: CorrelativeConfig) -> float:
-    """The highest structure inlier ratio of a refinement that lands on another pose (farther
-    than ``alias_radius`` or turned more than ``separation`` / 2) without contradicting free
-    space: how well the scans' layout explains a second pose. 0 when none does."""
-    others = [r.inlier_ratio for r in refined
-              if not same_pose(best.T, r.T, search.alias_radius, search.separation / 2)
-              and not r.free_space > FREE_SPACE.max_violation]   # NaN (not measured) counts
-    return max(others, default=0.0)
+    result = None
+    for peak in _separated_peaks(coarse, search.hypotheses, np.radians(search.separation)):
+        yaw0 = peak[1]
+        fine = np.radians(np.arange(-search.yaw_step + search.fine_step, search.yaw_step, search.fine_step))
+        _, yaw, tx, ty = max((_best_shift(src_xy, target_f, grid, yaw0 + d) for d in fine), key=lambda p: p[0])
+        other = refine(_coarse_alignment(yaw, tx, ty, search), source_cloud, target_cloud, config)
+        result = other if result is None else better_of(result, other, config.inlier_radius)
+    assert result is not None
+    return result
 
 
 class _Grid:
@@ -125,40 +97,16 @@ def _structure_xy(cloud: PreparedCloud) -> np.ndarray:
     return np.asarray(pts[:, :2], np.float64)
 
 
-def _correlation(src_xy: np.ndarray, target_f: np.ndarray, grid: _Grid, yaw: float) -> np.ndarray:
-    """corr[d] = sum_x S(x) T(x + d): the overlap of the source turned by ``yaw`` and shifted by
-    d with the target (negative shifts wrapped to the end)."""
+def _best_shift(src_xy: np.ndarray, target_f: np.ndarray, grid: _Grid, yaw: float) -> tuple[float, float, float, float]:
+    """(score, yaw, tx, ty): the translation whose turned source image overlaps the target most."""
     c, s = np.cos(yaw), np.sin(yaw)
     turned = src_xy @ np.array([[c, -s], [s, c]]).T
     source_f = np.fft.rfft2(grid.raster(turned), grid.padded)
-    return np.fft.irfft2(np.conj(source_f) * target_f, grid.padded)
-
-
-def _best_shift(src_xy: np.ndarray, target_f: np.ndarray, grid: _Grid, yaw: float) -> tuple[float, float, float, float]:
-    """(score, yaw, tx, ty): the translation whose turned source image overlaps the target most."""
-    corr = _correlation(src_xy, target_f, grid, yaw)
+    corr = np.fft.irfft2(np.conj(source_f) * target_f, grid.padded)   # corr[d] = sum_x S(x) T(x + d)
     i, j = divmod(int(np.argmax(corr)), grid.padded[1])
     di = i if i < grid.n else i - grid.padded[0]
     dj = j if j < grid.n else j - grid.padded[1]
     return float(corr[i, j]), float(yaw), di * grid.cell, dj * grid.cell
-
-
-def _alias_shift(src_xy: np.ndarray, target_f: np.ndarray, grid: _Grid, yaw: float, best: tuple[float, float],
-                 radius: float) -> tuple[float, float] | None:
-    """The highest local maximum of the correlation at ``yaw`` farther than ``radius`` from the
-    ``best`` shift -- a local maximum, the peak of its own neighbourhood of ``radius``, so the
-    best peak's shoulder is not taken for a second place; None when there is none."""
-    from scipy.ndimage import maximum_filter
-
-    corr = np.fft.fftshift(_correlation(src_xy, target_f, grid, yaw))
-    shifts = (np.arange(grid.padded[0]) - grid.padded[0] // 2) * grid.cell   # fftshift'd index -> metres
-    size = 2 * int(np.ceil(radius / grid.cell)) + 1
-    peak = (corr == maximum_filter(corr, size=size, mode="constant")) & (corr > 0)
-    peak &= (shifts[:, None] - best[0]) ** 2 + (shifts[None, :] - best[1]) ** 2 > radius ** 2
-    if not peak.any():
-        return None
-    i, j = divmod(int(np.argmax(np.where(peak, corr, -np.inf))), grid.padded[1])
-    return float(shifts[i]), float(shifts[j])
 
 
 def _separated_peaks(peaks: list[tuple[float, float, float, float]], k: int, separation: float) -> list:

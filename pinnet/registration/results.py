@@ -35,10 +35,6 @@ class RegistrationResult:
     num_source_points: int           # downsampled source voxels (denominator of inlier_ratio)
     free_space: float = float("nan")  # structure put where the other scan's beams passed through, the
                                      # larger of the two ways' fractions (visibility.py); NaN: not measured
-    runner_up_ratio: float = float("nan")  # correlative search: the best inlier_ratio of another pose it refined
-                                     # that does not contradict free space (0: none); NaN: not measured
-    keypoint_overlap: float = float("nan")  # fraction of the source's PinNet keypoints with a target keypoint
-                                     # within 1 m after T (corroboration.py); NaN: not measured
 
     @property
     def covariance(self) -> np.ndarray:

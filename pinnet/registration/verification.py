@@ -66,13 +66,6 @@ class FreeSpaceRule:
     max_violation: float        # reject above this violating fraction (RegistrationResult.free_space)
     min_inlier_ratio: float     # at or below it, accept from this structure inlier ratio up
     max_slide: float | None = None   # and no direction much freer to slide than the next (slide_ratio); None: any
-    # For a pose found without correspondences (the correlative search; CORRELATIVE_RULE): at
-    # least this fraction of the source's PinNet keypoints on target keypoints
-    # (RegistrationResult.keypoint_overlap) ...
-    min_keypoint_overlap: float | None = None
-    # ... and no other pose the search refined within this much structure inlier ratio of it
-    # (RegistrationResult.runner_up_ratio). None: not asked.
-    min_margin: float | None = None
 
 
 @dataclass(frozen=True)
@@ -171,30 +164,6 @@ class VerificationConfig:
 #: worlds 255-259 (docs/BENCHMARKS.md, "Free space").
 FREE_SPACE = FreeSpaceRule(max_violation=0.15, min_inlier_ratio=0.31, max_slide=5.0)
 
-#: The free-space rule of the correlative search (``TUNED[CORRELATIVE]``): FREE_SPACE's, and the
-#: pose corroborated by PinNet's keypoints (``corroboration.py``) with no second pose the search
-#: refined within ``min_margin`` of its overlap (``RegistrationResult.runner_up_ratio``).
-#: Chosen on the records of ``bench/describer_cascade.py --records`` (2026-12-25 (d)): validation
-#: worlds 160-174 VLP-16 <= 20 m any yaw (390 candidates) and 150-154 HDL-64 (210), and VLP-16
-#: worlds 250-254 (290) -- spent before, and chosen for what happened there: FREE_SPACE alone let
-#: 4 of the search's wrong poses through. Of the correlative poses FREE_SPACE's region holds
-#: (violation <= 0.15, ratio >= 0.31, slide <= 5), the wrong ones fail in two ways, each seen
-#: only on 250-254 (validation has none in the region):
-#:
-#: * aliases of candidates that share almost no place (true overlap 0.10-0.14) with no second
-#:   pose at all: PinNet keypoint overlap 0.018-0.034, against >= 0.074 for every right pose
-#:   (0.089 VLP-16 250-254, 0.188 VLP-16 validation, 0.074 HDL-64 validation; 389 right poses):
-#:   ``min_keypoint_overlap = 0.06``, the middle of that gap;
-#: * poses slid 2.3 m (RE 0.3 deg) along scans that really overlap, with the right pose the
-#:   search's runner-up: margins 0.051-0.072 (keypoint overlap 0.116-0.155, like right poses),
-#:   against >= 0.093 for every right pose: ``min_margin = 0.08``, the middle of that gap.
-#:
-#: With both, on those records, no wrong correlative pose passes and every right one does; the
-#: default cascade's VLP-16 loops kept go 112 -> 116 of 120 on validation and 117 -> 120 on
-#: 250-254, HDL-64 unchanged (80 of 80). Both gaps are narrow (0.03-0.04 wide) and found on one
-#: set of worlds; the held-out figures are in docs/BENCHMARKS.md, "Keypoints that corroborate".
-CORRELATIVE_RULE = replace(FREE_SPACE, min_keypoint_overlap=0.06, min_margin=0.08)
-
 #: The correspondence-free stage of a registration cascade (``correlative.py``): it counts no
 #: correspondences, so only its inlier ratio and chi^2 can verify it.
 CORRELATIVE = "correlative"
@@ -221,7 +190,7 @@ TUNED: dict[str, VerificationConfig] = {
     # Retune whenever the weights change (docs/TRAINING.md, "Shipped weights").
     "pinnet": VerificationConfig(min_inlier_ratio=0.36, max_gicp_error=120.0, min_correspondence_inliers=10,
                                  overlap_inlier_ratio=0.71, free_space=FREE_SPACE),
-    # The correlative search is not accepted on its own overlap: it maximises structure
+    # The correlative search is never accepted on its own overlap: it maximises structure
     # overlap over every yaw and shift, so its overlap is no evidence -- on validation worlds
     # (``bench/describer_cascade.py``) wrong candidates reached 0.389 (HDL-64) and 0.356 (VLP-16),
     # and on held-out worlds 240-244 aliased wrong poses of sparse VLP-16 scans 0.52 (6 of 170
@@ -230,11 +199,7 @@ TUNED: dict[str, VerificationConfig] = {
     # it accepted 4 wrong VLP-16 poses of 170 wrong candidates (FREE_SPACE's comment).
     # (Its coarse_ok is always True -- it fits no correspondences -- so a free-space rule given to
     # it would never be held back by chi^2 either.)
-    # Since 2026-12-25 (d) it is accepted by its own free-space rule, which also asks PinNet's
-    # keypoints to corroborate the pose and no second pose to explain the scans nearly as well
-    # (CORRELATIVE_RULE's comment); its own three checks still never pass (ratio threshold inf).
-    CORRELATIVE: VerificationConfig(min_inlier_ratio=float("inf"), max_gicp_error=290.0, min_correspondence_inliers=0,
-                                    free_space=CORRELATIVE_RULE),
+    CORRELATIVE: VerificationConfig(min_inlier_ratio=float("inf"), max_gicp_error=290.0, min_correspondence_inliers=0),
 }
 
 
@@ -293,8 +258,7 @@ def slide_ratio(information) -> np.ndarray:
 
 
 def threshold_checks(inlier_ratio, gicp_error, coarse_ok, num_correspondence_inliers,
-                     config: VerificationConfig, free_space=None, slide=None, keypoint_overlap=None,
-                     runner_up=None) -> tuple[np.ndarray, ...]:
+                     config: VerificationConfig, free_space=None, slide=None) -> tuple[np.ndarray, ...]:
     """The checks of the module docstring, elementwise over scalars or arrays (the tuning
     scores stored records with the same function ``verify`` uses): the inlier ratio, chi^2 and
     correspondence checks as they stand, then free space -- not contradicted (``free``), and
@@ -302,9 +266,7 @@ def threshold_checks(inlier_ratio, gicp_error, coarse_ok, num_correspondence_inl
     coarse step behind it (``free_path``); :func:`accepted_by` combines them.
     ``free_space`` None or NaN: not measured, so neither rejected nor accepted by it.
     ``slide`` (:func:`slide_ratio` of the poses' information): held against the rule's
-    ``max_slide``; None: not measured, so not held against it (NaN: not accepted by the path).
-    ``keypoint_overlap`` and ``runner_up`` (``RegistrationResult``'s): held against the rule's
-    ``min_keypoint_overlap`` and ``min_margin`` the same way."""
+    ``max_slide``; None: not measured, so not held against it (NaN: not accepted by the path)."""
     ratio = np.asarray(inlier_ratio, np.float64)
     inl = ratio >= config.min_inlier_ratio
     chi = np.asarray(gicp_error, np.float64) <= config.max_gicp_error   # NaN compares False: rejected
@@ -322,10 +284,6 @@ def threshold_checks(inlier_ratio, gicp_error, coarse_ok, num_correspondence_inl
         free_path = free_path | ((fs <= rule.max_violation) & (ratio >= rule.min_inlier_ratio) & (chi | fitted))
         if rule.max_slide is not None and slide is not None:
             free_path = free_path & (np.asarray(slide, np.float64) <= rule.max_slide)
-        if rule.min_keypoint_overlap is not None and keypoint_overlap is not None:
-            free_path = free_path & (np.asarray(keypoint_overlap, np.float64) >= rule.min_keypoint_overlap)
-        if rule.min_margin is not None and runner_up is not None:
-            free_path = free_path & (ratio - np.asarray(runner_up, np.float64) >= rule.min_margin)
     return inl, chi, coarse, free, free_path
 
 
@@ -341,7 +299,7 @@ def verify(result: RegistrationResult, config: VerificationConfig = Verification
     gives the tuned ones with it."""
     inl, chi, coarse, free, free_path = (bool(x) for x in threshold_checks(
         result.inlier_ratio, result.gicp_error, result.coarse_ok, result.num_correspondence_inliers, config,
-        result.free_space, slide_ratio(result.information), result.keypoint_overlap, result.runner_up_ratio))
+        result.free_space, slide_ratio(result.information)))
     accepted = bool(accepted_by(inl, chi, coarse, free, free_path))
     return Verdict(accepted, inl, chi, coarse, free_space_ok=free,
                    by_free_space=accepted and not (inl and coarse and chi))
