@@ -283,14 +283,18 @@ def test_a_free_space_acceptance_a_later_stages_better_different_pose_contradict
     assert any("ambiguous" in reason for reason in got.verdict.reasons)
 
 
+def recording(calls: list, name: str, result):
+    """A stage's registration that notes in ``calls`` that the cascade ran it."""
+    def register():
+        calls.append(name)
+        return result
+    return register
+
+
 def test_by_default_only_the_correlative_search_challenges_and_a_describer_in_between_is_not_run(weak_and_true):
     weak, true = weak_and_true
     calls = []
-
-    def fpfh():
-        calls.append("fpfh")
-        return true
-
+    fpfh = recording(calls, "fpfh", true)
     got = register_cascade([Stage("pinnet", lambda: weak, FEW_CORRESPONDENCES), Stage("fpfh", fpfh, FEW_CORRESPONDENCES),
                             Stage(CORRELATIVE, lambda: true, VerificationConfig.for_describer(CORRELATIVE))],
                            rival=RivalConfig())
@@ -333,11 +337,7 @@ def test_a_free_space_acceptance_stands_when_no_later_pose_explains_the_scans_be
 def test_only_a_free_space_acceptance_is_challenged_and_only_when_asked(weak_and_true):
     weak, true = weak_and_true
     calls = []
-
-    def later():
-        calls.append("later")
-        return true
-
+    later = recording(calls, "later", true)
     outright = replace(weak, num_correspondence_inliers=40)   # the stage's own three checks accept it
     for first, rival in ((outright, {"rival": RivalConfig()}), (weak, {})):   # {}: the default, off
         got = register_cascade([Stage("pinnet", lambda first=first: first, FEW_CORRESPONDENCES),
