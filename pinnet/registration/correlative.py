@@ -52,9 +52,11 @@ def correlative_register(source_cloud: PreparedCloud, target_cloud: PreparedClou
                          search: CorrelativeConfig = CorrelativeConfig()) -> RegistrationResult:
     """Register a pair from its clouds alone (module docstring). The result counts no
     correspondences (``num_correspondences`` = 0, ``descriptor_distance`` NaN)."""
+    from scipy import fft as scipy_fft
+
     src_xy, tgt_xy = _structure_xy(source_cloud), _structure_xy(target_cloud)
     grid = _Grid(search.cell, search.extent)
-    target_f = np.fft.rfft2(grid.dilated(grid.raster(tgt_xy)), grid.padded)
+    target_f = scipy_fft.rfft2(grid.dilated(grid.raster(tgt_xy)), grid.padded)
     coarse = [_best_shift(src_xy, target_f, grid, y) for y in np.radians(np.arange(0.0, 360.0, search.yaw_step))]
     result = None
     for peak in _separated_peaks(coarse, search.hypotheses, np.radians(search.separation)):
@@ -99,14 +101,19 @@ def _structure_xy(cloud: PreparedCloud) -> np.ndarray:
 
 def _best_shift(src_xy: np.ndarray, target_f: np.ndarray, grid: _Grid, yaw: float) -> tuple[float, float, float, float]:
     """(score, yaw, tx, ty): the translation whose turned source image overlaps the target most."""
+    from scipy import fft as scipy_fft
+
     c, s = np.cos(yaw), np.sin(yaw)
     turned = src_xy @ np.array([[c, -s], [s, c]]).T
-    source_f = np.fft.rfft2(grid.raster(turned), grid.padded)
-    corr = np.fft.irfft2(np.conj(source_f) * target_f, grid.padded)   # corr[d] = sum_x S(x) T(x + d)
+    source_f = scipy_fft.rfft2(grid.raster(turned), grid.padded)
+    corr = scipy_fft.irfft2(np.conj(source_f) * target_f, grid.padded)   # corr[d] = sum_x S(x) T(x + d)
+    # The scores are sums of the dilation's weights, multiples of 1/4: rounded to them, a tie
+    # goes to the first shift whatever the FFT's rounding (single precision: 3-6x faster)
+    corr = np.rint(corr * 4.0)
     i, j = divmod(int(np.argmax(corr)), grid.padded[1])
     di = i if i < grid.n else i - grid.padded[0]
     dj = j if j < grid.n else j - grid.padded[1]
-    return float(corr[i, j]), float(yaw), di * grid.cell, dj * grid.cell
+    return float(corr[i, j]) / 4.0, float(yaw), di * grid.cell, dj * grid.cell
 
 
 def _separated_peaks(peaks: list[tuple[float, float, float, float]], k: int, separation: float) -> list:
