@@ -19,7 +19,8 @@ the next one on the same prepared clouds, and so on:
   pose as an earlier stage's is accepted. Off because agreement is not independence: GICP
   carries two coarse poses into the same wrong basin often enough that on held-out sparse
   16-beam scans it accepted wrong poses (docs/BENCHMARKS.md, "Registration cascade");
-* optionally (``rival``, off by default), a pose accepted on free space alone
+* optionally (``rival``; off in this function by default, on in ``register-pairs`` since
+  2026-12-25 (d)), a pose accepted on free space alone
   (``Verdict.by_free_space``: too few consistent correspondences, or chi^2 or the inlier ratio
   failing, but overlap enough and no free space broken) -- the weakest acceptance -- is
   challenged: the later stages (``RivalConfig.challengers``: by default the correlative search
@@ -29,9 +30,10 @@ the next one on the same prepared clouds, and so on:
   it outright, otherwise the pair is rejected with the rival's pose as its ``T``. Why: on
   held-out 16-beam worlds 275-279 two loop pairs were accepted this way 4.5-4.8 m off (fits of
   4-5 correspondences) while the correlative search found the true pose with 0.56 of the
-  structure on the target against 0.43. Off because it costs: about half of the 16-beam loops
-  are accepted on free space alone, and each then also pays the correlative search
-  (docs/BENCHMARKS.md, "A rival pose");
+  structure on the target against 0.43. It costs: about half of the 16-beam loops are
+  accepted on free space alone, and each then also pays the correlative search (1.5x the
+  median time per 16-beam candidate on held-out worlds 285-289; docs/BENCHMARKS.md, "A rival
+  pose", "The challenge by the correlative search alone");
 * when none is accepted, the better of the rejected ones (:func:`pipeline.better_of`: one
   consistent with free space before one contradicting it; then the same pose -> more
   consistent correspondences, otherwise more source structure on the target), so a caller

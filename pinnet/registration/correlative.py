@@ -108,7 +108,8 @@ def _best_shift(src_xy: np.ndarray, target_f: np.ndarray, grid: _Grid, yaw: floa
     source_f = scipy_fft.rfft2(grid.raster(turned), grid.padded)
     corr = scipy_fft.irfft2(np.conj(source_f) * target_f, grid.padded)   # corr[d] = sum_x S(x) T(x + d)
     # The scores are sums of the dilation's weights, multiples of 1/4: rounded to them, a tie
-    # goes to the first shift whatever the FFT's rounding (single precision: 3-6x faster)
+    # goes to the first shift whatever the FFT's rounding (single precision: the padded forward
+    # transform ~6x faster than numpy's double one here)
     corr = np.rint(corr * 4.0)
     i, j = divmod(int(np.argmax(corr)), grid.padded[1])
     di = i if i < grid.n else i - grid.padded[0]
