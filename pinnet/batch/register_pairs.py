@@ -19,7 +19,7 @@ detect-loops' engine leaves off) and write one JSON line per pair (DESIGN.md "Co
   free space alone is registered by the correlative search too and given up for a different
   pose that explains the scans better (``RivalConfig``): on held-out 16-beam worlds 275-284 it
   caught the 3 wrong poses the cascade had accepted and lost no right loop (not the flips of a
-  half-turn-symmetric world, 290-294, which the search found too). A frame is described by a later describer only when one of its pairs needs it. Why:
+  locally half-turn-symmetric world, 290-294, which the search found too). A frame is described by a later describer only when one of its pairs needs it. Why:
   the learned and the handcrafted descriptors fail on different pairs, and on sparse pairs far
   apart both can fail while the scans' layout from above still agrees (docs/BENCHMARKS.md,
   "Registration cascade").
