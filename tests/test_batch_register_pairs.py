@@ -210,13 +210,36 @@ def test_pinnet_frames_made_side_by_side_give_the_lines_of_one_at_a_time(revisit
 
 
 @pytest.mark.timeout(120)
-def test_the_challenge_keeps_the_accepted_poses_of_pairs_no_other_pose_explains_better(revisit_sequence, pair_file,
-                                                                                       tmp_path):
-    lines = {}
-    for extra in (("--no-challenge",), ()):   # (): the default, challenged
-        out = tmp_path / f"reg{len(extra)}.jsonl"
-        res = _run(revisit_sequence.seq, pair_file, out, *extra)
-        assert res.exit_code == 0, res.output
-        lines[extra] = [{k: v for k, v in json.loads(line).items() if k != "time_ms"}
-                        for line in out.read_text().splitlines()]
-    assert lines[()] == lines[("--no-challenge",)] and all(d["accepted"] for d in lines[()])
+def test_the_challenge_runs_the_correlative_search_on_free_space_acceptances_and_keeps_their_right_poses(
+        revisit_sequence, pair_file, tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    import pinnet.registration.cascade as cascade
+    from pinnet.batch.register_pairs import register_pairs
+    from pinnet.registration import VerificationConfig
+
+    searched = []
+
+    def correlative_register(*args, **kw):   # the real search, counted
+        searched.append(1)
+        return real(*args, **kw)
+
+    real = cascade.correlative_register
+    monkeypatch.setattr(cascade, "correlative_register", correlative_register)
+    # FPFH's own checks cannot pass (no count reaches 10**6): each pair is accepted on free space alone
+    weak = replace(VerificationConfig.for_describer("fpfh"), min_correspondence_inliers=10**6)
+    lines, calls = {}, {}
+    for challenge in (False, True):
+        out = tmp_path / f"reg{challenge}.jsonl"
+        searched.clear()
+        register_pairs(revisit_sequence.seq, pair_file, out,
+                       _pairs_config(fallbacks=("correlative",), verification=weak, challenge=challenge), progress=False)
+        calls[challenge] = len(searched)
+        lines[challenge] = [{k: v for k, v in json.loads(line).items() if k != "time_ms"}
+                            for line in out.read_text().splitlines()]
+    assert calls == {False: 0, True: 2}          # challenged: the search ran for each pair
+    assert lines[True] == lines[False] and all(d["accepted"] and d["describer"] == "fpfh" for d in lines[True])
+    P = revisit_sequence.poses
+    for r in read_pair_results(tmp_path / "regTrue.jsonl"):
+        re, te = registration_errors(r.T, np.linalg.inv(P[r.target]) @ P[r.source])
+        assert re[0] < 0.5 and te[0] < 0.05, (r.source, r.target, re, te)
