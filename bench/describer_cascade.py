@@ -20,8 +20,9 @@ structure overlap is printed); "sharing no place": the wrong candidates whose tr
 overlap is below any ratio verification accepts (``SHARED_PLACE``), which cannot pass at their
 true pose. The tuned thresholds include the free-space rule (``verification.FREE_SPACE``); two
 rows show the cascade without it. The default challenges a free-space acceptance by the
-correlative search (``cascade.RivalConfig``); one row without the challenge, one with every
-later stage challenging. Time per candidate: the
+correlative search (``cascade.RivalConfig``), which leaves the challenged pose out of its search;
+one row without the challenge, one with every later stage challenging, one with the search
+refining every peak (the challenge before 2026-12-25 (e)). Time per candidate: the
 description of both scans by every describer the candidate reached (each scan is described once and
 its time charged to every candidate that uses it, as if described for it) plus the registration(s),
 median over loops.
@@ -73,6 +74,7 @@ CASCADE = ("pinnet", "fpfh", CORRELATIVE)   # register-pairs' default
 # label alone also counts scans that really overlap, which a map should accept.
 SHARED_PLACE = min([FREE_SPACE.min_inlier_ratio] + [c.min_inlier_ratio for c in TUNED.values()])
 # label: (stages in order, agreement, the free-space rule of the tuned thresholds on)
+FULL_SEARCH = "the challenge refining every peak of the search"   # the default's before 2026-12-25 (e)
 ORDERS = {"PinNet": (("pinnet",), None, True), "FPFH": (("fpfh",), None, True),
           "correlative search": ((CORRELATIVE,), None, True),
           "PinNet, then FPFH": (("pinnet", "fpfh"), None, True), "FPFH, then PinNet": (("fpfh", "pinnet"), None, True),
@@ -81,6 +83,7 @@ ORDERS = {"PinNet": (("pinnet",), None, True), "FPFH": (("fpfh",), None, True),
           "PinNet, then FPFH, then correlative, with the rival challenge (default)": (CASCADE, None, True,
                                                                                      RivalConfig()),
           "the challenge by every later stage": (CASCADE, None, True, RivalConfig(challengers=None)),
+          FULL_SEARCH: (CASCADE, None, True, RivalConfig()),
           "the cascade without the free-space rule": (CASCADE, None, False),
           "the cascade without the free-space rule, with agreement (opt-in)": (CASCADE, AgreementConfig(), False)}
 DEFAULT = "PinNet, then FPFH, then correlative, with the rival challenge (default)"
@@ -154,23 +157,35 @@ def main() -> None:
         for a, b, kind in jobs:
             T_gt = np.linalg.inv(scans[b][1]) @ scans[a][1]
             kinds.append(kind)
-            done: dict[str, tuple] = {}   # stage -> (result, registration seconds), each made once
+            done: dict[str, tuple] = {}   # stage (or ("challenge", stage)) -> (result, seconds), each made once
+            used: list = []                # what the current row's cascade called
+
+            def timed(key, call):  # noqa: ANN001, ANN202
+                used.append(key)
+                if key not in done:
+                    t = time.perf_counter()
+                    done[key] = (call(), time.perf_counter() - t)
+                return done[key][0]
 
             def made(name: str):  # noqa: ANN202
-                if name not in done:
-                    t = time.perf_counter()
-                    if name == CORRELATIVE:
-                        r = correlative_register(clouds[a], clouds[b], cfg)
-                    else:
-                        r = register(desc[name, a], desc[name, b], clouds[a], clouds[b], cfg)
-                    done[name] = (r, time.perf_counter() - t)
-                return done[name][0]
+                if name == CORRELATIVE:
+                    return timed(name, lambda: correlative_register(clouds[a], clouds[b], cfg))
+                return timed(name, lambda: register(desc[name, a], desc[name, b], clouds[a], clouds[b], cfg))
+
+            def challenged(name: str, T, metres: float, degrees: float):  # noqa: ANN001, ANN202
+                if name != CORRELATIVE:
+                    return made(name)
+                return timed(("challenge", name), lambda: correlative_register(
+                    clouds[a], clouds[b], cfg, other_than=T, within=(metres, degrees)))
 
             for label, (order, agreement, free_space, *rival) in ORDERS.items():
-                stages = [Stage(n, lambda n=n: made(n), verification[n, free_space]) for n in order]
+                stages = [Stage(n, lambda n=n: made(n), verification[n, free_space],
+                                None if label == FULL_SEARCH else lambda T, m, d, n=n: challenged(n, T, m, d))
+                          for n in order]
+                used.clear()
                 c = register_cascade(stages, cfg.inlier_radius, agreement, *rival)   # rival: off unless given
-                seconds = sum(done[n][1] + (0.0 if n == CORRELATIVE else desc_s[n, a] + desc_s[n, b])
-                              for n in c.tried)
+                seconds = sum(done[k][1] for k in set(used)) + sum(desc_s[n, a] + desc_s[n, b] for n in set(c.tried)
+                                                                    if n != CORRELATIVE)
                 re, te = registration_errors(c.result.T[None], T_gt[None])
                 rows[label].append((bool(re[0] < 5.0 and te[0] < 2.0), c.verdict.accepted, len(c.tried), seconds,
                                     float(te[0]), float(re[0])))
@@ -180,6 +195,8 @@ def main() -> None:
             overlaps.append(overlap)
             record = dict(seed=seed, kind=kind, T_gt=T_gt, true_overlap=overlap, stages={})
             for n, (r, _) in done.items():   # what each stage's inlier ratio says, for its threshold
+                if not isinstance(n, str):   # a challenge's search, not the stage's own registration
+                    continue
                 re, te = registration_errors(r.T[None], T_gt[None])
                 ratios.setdefault(n, []).append((kind, bool(re[0] < 5.0 and te[0] < 2.0), r.inlier_ratio))
                 v = verify(r, verification[n, True])

@@ -220,8 +220,8 @@ def test_the_challenge_runs_the_correlative_search_on_free_space_acceptances_and
 
     searched = []
 
-    def correlative_register(*args, **kw):   # the real search, counted
-        searched.append(1)
+    def correlative_register(*args, **kw):   # the real search, counted with the pose it leaves out
+        searched.append(kw.get("other_than"))
         return real(*args, **kw)
 
     real = cascade.correlative_register
@@ -235,6 +235,7 @@ def test_the_challenge_runs_the_correlative_search_on_free_space_acceptances_and
         register_pairs(revisit_sequence.seq, pair_file, out,
                        _pairs_config(fallbacks=("correlative",), verification=weak, challenge=challenge), progress=False)
         calls[challenge] = len(searched)
+        assert all(T is not None for T in searched)   # a challenge searches for poses other than the held one
         lines[challenge] = [{k: v for k, v in json.loads(line).items() if k != "time_ms"}
                             for line in out.read_text().splitlines()]
     assert calls == {False: 0, True: 2}          # challenged: the search ran for each pair

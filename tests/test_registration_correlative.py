@@ -33,3 +33,40 @@ def test_peaks_closer_in_yaw_than_the_separation_count_once_across_the_full_turn
              (6.0, deg(180.0), 0, 0)]
     got = _separated_peaks(peaks, 3, deg(CorrelativeConfig().separation))
     assert [p[0] for p in got] == [10.0, 8.0, 6.0]
+
+
+def test_a_challenge_leaves_the_challenged_pose_out_of_the_search_and_nothing_else(fpfh_real_pair, monkeypatch):
+    import pinnet.registration.correlative as correlative
+
+    src, _, tgt_cloud, T_ref, _ = fpfh_real_pair
+    cloud = prepare_cloud(src)
+    starts = []   # the coarse poses GICP refines
+    refine = correlative.refine
+    monkeypatch.setattr(correlative, "refine", lambda coarse, *a: starts.append(coarse.T) or refine(coarse, *a))
+    right = correlative_register(cloud, tgt_cloud)
+    assert registration_errors(right.T, T_ref)[1][0] < 0.10 and len(starts) == CorrelativeConfig().hypotheses
+    at_right = [T for T in starts if np.hypot(*(T[:2, 3] - right.T[:2, 3])) < 1.0]
+    assert len(at_right) == 1
+    # the peak at the challenged pose is not refined, the others are, as before
+    starts.clear()
+    correlative_register(cloud, tgt_cloud, other_than=right.T)
+    assert len(starts) == CorrelativeConfig().hypotheses - 1
+    assert not any(np.array_equal(T, at_right[0]) for T in starts)
+    # a pose no peak is near leaves out nothing: the search's own result, bit for bit
+    far = right.T.copy()
+    far[:2, 3] += 40.0
+    assert np.array_equal(correlative_register(cloud, tgt_cloud, other_than=far).T, right.T)
+    # one peak only, and it is at the challenged pose: it is refined all the same
+    one = correlative_register(cloud, tgt_cloud, search=CorrelativeConfig(hypotheses=1), other_than=right.T)
+    assert np.array_equal(one.T, right.T)
+
+
+def test_the_search_gives_the_same_pose_on_one_thread_as_on_two(fpfh_real_pair):
+    src, _, tgt_cloud, _, _ = fpfh_real_pair
+    A = random_yaw_offset(np.random.default_rng(5))
+    moved = src.copy()
+    moved[:, :3] = src[:, :3] @ A[:3, :3].T + A[:3, 3]
+    cloud = prepare_cloud(moved)
+    cloud.origin = A[:3, 3]
+    one, two = (correlative_register(cloud, tgt_cloud, search=CorrelativeConfig(workers=w)) for w in (1, 2))
+    assert np.array_equal(one.T, two.T)

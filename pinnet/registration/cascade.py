@@ -48,6 +48,8 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
+import numpy as np
+
 from pinnet.description import Description
 
 from .correlative import CorrelativeConfig, correlative_register
@@ -60,11 +62,15 @@ from .verification import CORRELATIVE, FREE_SPACE, Verdict, VerificationConfig, 
 @dataclass(frozen=True)
 class Stage:
     """One step of a cascade: its name, the registration it makes of the pair (called only
-    when the pair reaches it) and the thresholds that registration is verified by."""
+    when the pair reaches it) and the thresholds that registration is verified by; optionally
+    ``challenge``, the registration it makes when it challenges a pose (given with what counts
+    as the same pose: metres, degrees), which may leave that pose out of its search (the
+    correlative stage's does; None: ``register``)."""
 
     name: str
     register: Callable[[], RegistrationResult]
     verification: VerificationConfig
+    challenge: Callable[[np.ndarray, float, float], RegistrationResult] | None = None
 
 
 def descriptor_stage(name: str, describe: Callable[[], tuple[Description, Description]],
@@ -81,9 +87,12 @@ def correlative_stage(source_cloud: PreparedCloud, target_cloud: PreparedCloud,
                       config: RegistrationConfig = RegistrationConfig(),
                       search: CorrelativeConfig = CorrelativeConfig()) -> Stage:
     """The correspondence-free stage (``correlative.py``), verified by
-    ``VerificationConfig.for_describer("correlative")``."""
+    ``VerificationConfig.for_describer("correlative")``; as a challenger it leaves out the
+    peak at the challenged pose (``correlative_register(other_than=...)``)."""
     return Stage(CORRELATIVE, lambda: correlative_register(source_cloud, target_cloud, config, search),
-                 VerificationConfig.for_describer(CORRELATIVE))
+                 VerificationConfig.for_describer(CORRELATIVE),
+                 lambda T, metres, degrees: correlative_register(source_cloud, target_cloud, config, search,
+                                                                 other_than=T, within=(metres, degrees)))
 
 
 @dataclass(frozen=True)
@@ -178,7 +187,8 @@ def _challenged(held: CascadeResult, later: Sequence[Stage], tried: list[str], r
     for stage in later:
         if rival.challengers is not None and stage.name not in rival.challengers:
             continue
-        result = stage.register()
+        result = (stage.register() if stage.challenge is None
+                  else stage.challenge(pose.T, rival.translation, rival.degrees))
         tried.append(stage.name)
         if _rivals(result, pose, rival):
             challengers.append((result, stage))

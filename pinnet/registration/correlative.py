@@ -20,6 +20,7 @@ core, so the cascade tries it last (``cascade.py``).
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,24 +46,44 @@ class CorrelativeConfig:
     sigma_z: float = 0.5
     sigma_yaw_deg: float = 1.0
     sigma_tilt_deg: float = 3.0
+    # threads sharing the yaws' FFTs: 2 took the search from ~220 to ~160 ms a VLP-16 pair on
+    # the 2-core machine, with the same poses (docs/BENCHMARKS.md, "The search's yaws on two threads")
+    workers: int = 2
 
 
 def correlative_register(source_cloud: PreparedCloud, target_cloud: PreparedCloud,
                          config: RegistrationConfig = RegistrationConfig(),
-                         search: CorrelativeConfig = CorrelativeConfig()) -> RegistrationResult:
+                         search: CorrelativeConfig = CorrelativeConfig(), other_than: np.ndarray | None = None,
+                         within: tuple[float, float] = (1.0, 5.0)) -> RegistrationResult:
     """Register a pair from its clouds alone (module docstring). The result counts no
-    correspondences (``num_correspondences`` = 0, ``descriptor_distance`` NaN)."""
+    correspondences (``num_correspondences`` = 0, ``descriptor_distance`` NaN).
+
+    ``other_than`` (a target-from-source pose): a peak within ``within`` (metres in the plane,
+    degrees of yaw) of it is not refined, unless every peak is -- for a challenge, which only
+    asks whether a *different* pose explains the scans better (``cascade.RivalConfig``): GICP
+    from there lands back on the pose challenged, and skipping it saves a third of the search."""
     from scipy import fft as scipy_fft
 
     src_xy, tgt_xy = _structure_xy(source_cloud), _structure_xy(target_cloud)
     grid = _Grid(search.cell, search.extent)
     target_f = scipy_fft.rfft2(grid.dilated(grid.raster(tgt_xy)), grid.padded)
-    coarse = [_best_shift(src_xy, target_f, grid, y) for y in np.radians(np.arange(0.0, 360.0, search.yaw_step))]
+
+    def best_shifts(yaws: np.ndarray) -> list[tuple[float, float, float, float]]:
+        return list(pool.map(lambda yaw: _best_shift(src_xy, target_f, grid, yaw), yaws))
+
+    # The yaws are independent and their FFTs release the GIL: ``workers`` threads share them
+    # (threads per image, not one batched FFT: batches of padded images ran slower here)
+    with ThreadPoolExecutor(max(1, search.workers)) as pool:
+        coarse = best_shifts(np.radians(np.arange(0.0, 360.0, search.yaw_step)))
+        peaks = _separated_peaks(coarse, search.hypotheses, np.radians(search.separation))
+        offsets = np.radians(np.arange(-search.yaw_step + search.fine_step, search.yaw_step, search.fine_step))
+        fine = best_shifts(np.concatenate([peak[1] + offsets for peak in peaks]))   # every peak's at once
+    # the first best of each peak's own fine yaws
+    starts = [max(fine[k * len(offsets):(k + 1) * len(offsets)], key=lambda p: p[0]) for k in range(len(peaks))]
+    if other_than is not None:
+        starts = [p for p in starts if not _near(p, other_than, *within)] or starts
     result = None
-    for peak in _separated_peaks(coarse, search.hypotheses, np.radians(search.separation)):
-        yaw0 = peak[1]
-        fine = np.radians(np.arange(-search.yaw_step + search.fine_step, search.yaw_step, search.fine_step))
-        _, yaw, tx, ty = max((_best_shift(src_xy, target_f, grid, yaw0 + d) for d in fine), key=lambda p: p[0])
+    for _, yaw, tx, ty in starts:
         other = refine(_coarse_alignment(yaw, tx, ty, search), source_cloud, target_cloud, config)
         result = other if result is None else better_of(result, other, config.inlier_radius)
     assert result is not None
@@ -126,6 +147,13 @@ def _separated_peaks(peaks: list[tuple[float, float, float, float]], k: int, sep
             if len(out) == k:
                 break
     return out
+
+
+def _near(peak: tuple[float, float, float, float], T: np.ndarray, metres: float, degrees: float) -> bool:
+    """A peak's level pose within ``metres`` (in the plane) and ``degrees`` (of yaw) of ``T``."""
+    _, yaw, tx, ty = peak
+    turn = (yaw - np.arctan2(T[1, 0], T[0, 0]) + np.pi) % (2 * np.pi) - np.pi
+    return bool(np.hypot(tx - T[0, 3], ty - T[1, 3]) < metres and abs(turn) < np.radians(degrees))
 
 
 def _coarse_alignment(yaw: float, tx: float, ty: float, search: CorrelativeConfig) -> CoarseAlignment:
