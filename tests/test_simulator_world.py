@@ -67,6 +67,27 @@ def test_no_movable_object_overlaps_the_sensor(town_world):
         assert not inside.any(), f"frame {i}: a movable object covers the sensor"
 
 
+def test_a_parked_car_where_the_robot_drives_is_left_out_and_the_scan_is_not_empty():
+    """World 295 (campus): robot 2 drives through a parking slot around frame 282; with the car
+    there the sensor sat inside it and its HDL-64 scan came back empty."""
+    w = World(295, "campus")
+    poses = list(plan_fleet(w, SimulationConfig(world_seed=295, style="campus", robots=3, frames=300,
+                                                sensor="hdl64")).values())[2]
+    T, t = poses[282], 282 / 10.0
+    slots, keys = w.parking.occupied(t)
+    from pinnet.simulator.traffic import cars_covering
+
+    parked_here = cars_covering(T[:2, 3], w.parking.xy[slots], w.parking.yaw[slots], keys, w.seed, margin=0.5)
+    assert parked_here.any()          # the slot is occupied at that moment ...
+    dyn = w.dynamic_at(t, T[:2, 3], 120.0)
+    rel = T[:2, 3] - dyn.centers[:, :2]
+    c, s = np.cos(-dyn.yaws), np.sin(-dyn.yaws)
+    local = np.stack([c * rel[:, 0] - s * rel[:, 1], s * rel[:, 0] + c * rel[:, 1]], 1)
+    assert not np.all(np.abs(local) < dyn.sizes[:, :2] / 2 + 0.5, axis=1).any()   # ... but not around the robot
+    scan = LidarSimulator(w, sensor_profile("hdl64")).scan(T, t, 282, np.random.default_rng(0))
+    assert len(scan) > 50_000
+
+
 def test_parked_cars_differ_between_visits_and_traffic_moves(town_world):
     slots_t0, keys_t0 = town_world.parking.occupied(0.0)
     slots_t1, keys_t1 = town_world.parking.occupied(120.0)

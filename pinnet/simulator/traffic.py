@@ -47,12 +47,25 @@ class DynamicBoxes:
         return verts, faces, refl.astype(np.float32)
 
 
+def car_dimensions(key: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Length, width, height of the car model drawn from `key`."""
+    return 3.8 + 1.6 * hash01(seed, key, 1), 1.7 + 0.3 * hash01(seed, key, 2), 1.4 + 0.5 * hash01(seed, key, 3)
+
+
+def cars_covering(point_xy: np.ndarray, xy: np.ndarray, yaw: np.ndarray, key: np.ndarray, seed: int,
+                  margin: float) -> np.ndarray:
+    """Which cars' footprints, grown by `margin`, contain the point (a sensor that would be inside one)."""
+    length, width, _ = car_dimensions(key, seed)
+    d = point_xy - xy
+    along = np.cos(yaw) * d[:, 0] + np.sin(yaw) * d[:, 1]
+    across = -np.sin(yaw) * d[:, 0] + np.cos(yaw) * d[:, 1]
+    return (np.abs(along) < length / 2 + margin) & (np.abs(across) < width / 2 + margin)
+
+
 def car_boxes(xy: np.ndarray, z: np.ndarray, yaw: np.ndarray, key: np.ndarray,
               seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Each car is a body plus a narrower cabin; its model is drawn from `key`."""
-    length = 3.8 + 1.6 * hash01(seed, key, 1)
-    width = 1.7 + 0.3 * hash01(seed, key, 2)
-    height = 1.4 + 0.5 * hash01(seed, key, 3)
+    length, width, height = car_dimensions(key, seed)
     refl = (0.15 + 0.6 * hash01(seed, key, 4)).astype(np.float32)
     body_h = 0.55 * height
     body = np.c_[xy, z + 0.2 + body_h / 2]

@@ -13,7 +13,7 @@ from .placement import footprint_clear, frontage, left_normal
 from .roads import RoadGraph
 from .styles import StyleParams, style_params
 from .terrain import Terrain, ground_mesh
-from .traffic import DynamicBoxes, Movers, ParkingSlots, car_boxes, hash01
+from .traffic import DynamicBoxes, Movers, ParkingSlots, car_boxes, cars_covering, hash01
 
 GROUND_SPACING = 1.0      # heightfield grid, metres
 GROUND_MARGIN = 90.0      # terrain beyond the outermost road (a LiDAR sees the ground to ~70 m)
@@ -349,7 +349,8 @@ class World:
 
     def dynamic_at(self, t: float, sensor_xy: np.ndarray, radius: float) -> DynamicBoxes:
         """Everything movable present at time t within `radius` of the sensor. Objects that
-        would overlap the sensor itself (a car driving through the robot) are left out."""
+        would overlap the sensor itself (a car driving through the robot, a parked one where the
+        robot drives) are left out: a sensor inside a car returns nothing at all."""
         seed = self.seed
         slots, keys = self.parking.occupied(t)
         p_xy = self.parking.xy[slots]
@@ -362,6 +363,10 @@ class World:
         xy = np.concatenate([p_xy, v_xy])
         yaw = np.concatenate([self.parking.yaw[slots], v_yaw])
         key = np.concatenate([keys, v_key])
+        # robots keep half a metre from a car's side (a sensor inside one sees nothing: world
+        # 295's HDL-64 scans 2/208 and 2/282 were empty before this)
+        clear = ~cars_covering(np.asarray(sensor_xy, float), xy, yaw, key, seed, margin=0.5)
+        xy, yaw, key = xy[clear], yaw[clear], key[clear]
         c, sz, yw, refl = car_boxes(xy, self.terrain.height(xy), yaw, key, seed)
         h_xy, _ = self.pedestrians.state(t)
         d = np.linalg.norm(h_xy - sensor_xy, axis=1)
