@@ -340,7 +340,7 @@ def register_pairs(
                                         "consistent correspondences) by the correlative search too, and reject "
                                         "it when that finds a different pose that explains the scans better (T "
                                         "is then that pose). --no-challenge: faster, less safe (about half of "
-                                        "sparse 16-beam pairs pay the search, ~0.3 s)."),
+                                        "sparse 16-beam pairs pay the search, ~0.25 s)."),
     weights: Path | None = typer.Option(None, "--weights", help=_WEIGHTS_HELP),
     threads: int = typer.Option(2, "--threads", min=1, help=_BATCH_THREADS_HELP),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),

@@ -14,8 +14,9 @@ contradicts it, then the one leaving the most source structure on the target).
 Why: on sparse 16-beam pairs far apart both describers' correspondences can all be wrong
 (docs/BENCHMARKS.md, "Registration cascade"), while the scans' layout from above still agrees.
 It assumes upright sensors (ground robots; roll and pitch are left to GICP), as the upright
-hypothesis does, and a scene with vertical structure. It costs ~0.2-0.4 s per pair on one
-core, so the cascade tries it last (``cascade.py``).
+hypothesis does, and a scene with vertical structure. It costs ~0.2-0.3 s per VLP-16 pair with
+its yaws on two threads (``bench/correlative_search.py``; ~0.35 s on one), so the cascade tries
+it last (``cascade.py``).
 """
 
 from __future__ import annotations
@@ -46,8 +47,8 @@ class CorrelativeConfig:
     sigma_z: float = 0.5
     sigma_yaw_deg: float = 1.0
     sigma_tilt_deg: float = 3.0
-    # threads sharing the yaws' FFTs: 2 took the search from ~220 to ~160 ms a VLP-16 pair on
-    # the 2-core machine, with the same poses (docs/BENCHMARKS.md, "The search's yaws on two threads")
+    # threads sharing the yaws' FFTs: 2 took the search from 353 to 268 ms a VLP-16 pair on the
+    # 2-core machine, the same poses bit for bit (docs/BENCHMARKS.md, "The search's yaws on two threads")
     workers: int = 2
 
 
