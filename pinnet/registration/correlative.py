@@ -62,7 +62,9 @@ def correlative_register(source_cloud: PreparedCloud, target_cloud: PreparedClou
     ``other_than`` (a target-from-source pose): a peak within ``within`` (metres in the plane,
     degrees of yaw) of it is not refined, unless every peak is -- for a challenge, which only
     asks whether a *different* pose explains the scans better (``cascade.RivalConfig``): GICP
-    from there lands back on the pose challenged, and skipping it saves a third of the search."""
+    from that peak would come back to the pose challenged, which cannot rival itself. It saves
+    the cheapest of the refinements (one starting at the answer): 0.94x the search's time
+    (``bench/correlative_search.py``)."""
     from scipy import fft as scipy_fft
 
     src_xy, tgt_xy = _structure_xy(source_cloud), _structure_xy(target_cloud)
