@@ -9,7 +9,8 @@ from other tenants hits both alike) (a) with ``CorrelativeConfig(workers=1)`` an
 default's two threads; then (c) as a challenge of (b)'s pose (``other_than``: the peak there is
 not refined, the others are). Prints ms per pair (medians), whether (a) and (b) gave the same
 pose bit for bit, and how often (c) landed elsewhere than (b) (where it did not, another peak's
-GICP came back to (b)'s pose). Whether a challenge's verdicts change is measured where they are
+GICP came back to (b)'s pose, or every peak was near it and all were refined). Whether a
+challenge's verdicts change is measured where they are
 made, on PinNet's acceptances: ``bench/describer_cascade.py`` (its row "the challenge refining
 every peak"). About two minutes for the default 50 pairs.
 """

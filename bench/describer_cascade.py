@@ -157,7 +157,7 @@ def main() -> None:
         for a, b, kind in jobs:
             T_gt = np.linalg.inv(scans[b][1]) @ scans[a][1]
             kinds.append(kind)
-            done: dict[str, tuple] = {}   # stage (or ("challenge", stage)) -> (result, seconds), each made once
+            done: dict = {}   # stage (or ("challenge", stage, pose, ...)) -> (result, seconds), each made once
             used: list = []                # what the current row's cascade called
 
             def timed(key, call):  # noqa: ANN001, ANN202
@@ -175,7 +175,7 @@ def main() -> None:
             def challenged(name: str, T, metres: float, degrees: float):  # noqa: ANN001, ANN202
                 if name != CORRELATIVE:
                     return made(name)
-                return timed(("challenge", name), lambda: correlative_register(
+                return timed(("challenge", name, T.tobytes(), metres, degrees), lambda: correlative_register(
                     clouds[a], clouds[b], cfg, other_than=T, within=(metres, degrees)))
 
             for label, (order, agreement, free_space, *rival) in ORDERS.items():

@@ -45,13 +45,15 @@ def test_a_challenge_leaves_the_challenged_pose_out_of_the_search_and_nothing_el
     monkeypatch.setattr(correlative, "refine", lambda coarse, *a: starts.append(coarse.T) or refine(coarse, *a))
     right = correlative_register(cloud, tgt_cloud)
     assert registration_errors(right.T, T_ref)[1][0] < 0.10 and len(starts) == CorrelativeConfig().hypotheses
-    at_right = [T for T in starts if np.hypot(*(T[:2, 3] - right.T[:2, 3])) < 1.0]
-    assert len(at_right) == 1
-    # the peak at the challenged pose is not refined, the others are, as before
+    full = list(starts)
+    # one start lies within 1 m and 5 deg of the search's answer (level starts: the plane and the yaw)
+    near = [registration_errors(T, right.T) for T in full]
+    others = [T for T, (re, te) in zip(full, near) if not (te[0] < 1.0 and re[0] < 5.0)]
+    assert len(others) == len(full) - 1
+    # the peak at the challenged pose is not refined; the others are, the same ones in the same order
     starts.clear()
     correlative_register(cloud, tgt_cloud, other_than=right.T)
-    assert len(starts) == CorrelativeConfig().hypotheses - 1
-    assert not any(np.array_equal(T, at_right[0]) for T in starts)
+    assert len(starts) == len(others) and all(np.array_equal(a, b) for a, b in zip(starts, others))
     # a pose no peak is near leaves out nothing: the search's own result, bit for bit
     far = right.T.copy()
     far[:2, 3] += 40.0

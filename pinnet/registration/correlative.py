@@ -61,8 +61,10 @@ def correlative_register(source_cloud: PreparedCloud, target_cloud: PreparedClou
 
     ``other_than`` (a target-from-source pose): a peak within ``within`` (metres in the plane,
     degrees of yaw) of it is not refined, unless every peak is -- for a challenge, which only
-    asks whether a *different* pose explains the scans better (``cascade.RivalConfig``): GICP
-    from that peak would come back to the pose challenged, which cannot rival itself. It saves
+    asks whether a *different* pose explains the scans better (``cascade.RivalConfig``), and GICP
+    from a peak that close is expected back at the pose challenged, which cannot rival itself
+    (expected, not guaranteed: the peak is judged before GICP; on 390 validation and 290
+    held-out candidates no verdict changed, docs/BENCHMARKS.md). It saves
     the cheapest of the refinements (one starting at the answer): 0.94x the search's time
     (``bench/correlative_search.py``)."""
     from scipy import fft as scipy_fft
