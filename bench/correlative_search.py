@@ -38,7 +38,8 @@ from pinnet.training.splits import parse_seeds  # noqa: E402
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
+                                 formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 epilog=__doc__.split("\n\n", 1)[1])
     ap.add_argument("--seeds", default="160-164", help="worlds (validation 100-199)")
     ap.add_argument("--sensor", default="vlp16")
     ap.add_argument("--radius", type=float, default=20.0)
@@ -61,12 +62,14 @@ def main() -> None:
         runs = {}
         for name in (("one thread", "two threads") if k % 2 == 0 else ("two threads", "one thread")):
             t = time.perf_counter()
-            runs[name] = correlative_register(a_cloud, b_cloud, cfg, CorrelativeConfig(workers=1 if name == "one thread" else 2))
+            search = CorrelativeConfig(workers=1 if name == "one thread" else 2)
+            runs[name] = correlative_register(a_cloud, b_cloud, cfg, search)
             ms[name].append(1e3 * (time.perf_counter() - t))
         held = runs["two threads"]
         identical += bool(np.array_equal(runs["one thread"].T, held.T))
         t = time.perf_counter()
-        other = correlative_register(a_cloud, b_cloud, cfg, other_than=held.T, within=(rival.translation, rival.degrees))
+        other = correlative_register(a_cloud, b_cloud, cfg, other_than=held.T,
+                                     within=(rival.translation, rival.degrees))
         ms["challenge"].append(1e3 * (time.perf_counter() - t))
         differs += not np.array_equal(other.T, held.T)
         bar.update()
