@@ -54,17 +54,20 @@ def test_no_static_obstacle_near_any_sensor_position(style, seed):
         assert d.min() > 1.2, f"{name} passes {d.min():.2f} m from an obstacle at frame {int(d.argmin())}"
 
 
+def _boxes_covering(dyn, xy: np.ndarray) -> np.ndarray:  # noqa: ANN001
+    """Which of a scene's boxes have a footprint (plus 0.5 m) around the point ``xy``."""
+    rel = xy - dyn.centers[:, :2]
+    c, s = np.cos(-dyn.yaws), np.sin(-dyn.yaws)
+    local = np.stack([c * rel[:, 0] - s * rel[:, 1], s * rel[:, 0] + c * rel[:, 1]], 1)
+    return np.all(np.abs(local) < dyn.sizes[:, :2] / 2 + 0.5, axis=1)
+
+
 def test_no_movable_object_overlaps_the_sensor(town_world):
     poses = next(iter(plan_fleet(town_world, SimulationConfig(world_seed=3, robots=1, frames=400)).values()))
     for i in range(0, len(poses), 10):
         xy = poses[i, :2, 3]
         dyn = town_world.dynamic_at(i / 10.0, xy, 120.0)
-        # every box's footprint (plus 0.5 m) must exclude the sensor
-        rel = xy - dyn.centers[:, :2]
-        c, s = np.cos(-dyn.yaws), np.sin(-dyn.yaws)
-        local = np.stack([c * rel[:, 0] - s * rel[:, 1], s * rel[:, 0] + c * rel[:, 1]], 1)
-        inside = np.all(np.abs(local) < dyn.sizes[:, :2] / 2 + 0.5, axis=1)
-        assert not inside.any(), f"frame {i}: a movable object covers the sensor"
+        assert not _boxes_covering(dyn, xy).any(), f"frame {i}: a movable object covers the sensor"
 
 
 def test_a_parked_car_where_the_robot_drives_is_left_out_and_the_scan_is_not_empty():
@@ -79,11 +82,7 @@ def test_a_parked_car_where_the_robot_drives_is_left_out_and_the_scan_is_not_emp
 
     parked_here = cars_covering(T[:2, 3], w.parking.xy[slots], w.parking.yaw[slots], keys, w.seed, margin=0.5)
     assert parked_here.any()          # the slot is occupied at that moment ...
-    dyn = w.dynamic_at(t, T[:2, 3], 120.0)
-    rel = T[:2, 3] - dyn.centers[:, :2]
-    c, s = np.cos(-dyn.yaws), np.sin(-dyn.yaws)
-    local = np.stack([c * rel[:, 0] - s * rel[:, 1], s * rel[:, 0] + c * rel[:, 1]], 1)
-    assert not np.all(np.abs(local) < dyn.sizes[:, :2] / 2 + 0.5, axis=1).any()   # ... but not around the robot
+    assert not _boxes_covering(w.dynamic_at(t, T[:2, 3], 120.0), T[:2, 3]).any()   # ... but not around the robot
     scan = LidarSimulator(w, sensor_profile("hdl64")).scan(T, t, 282, np.random.default_rng(0))
     assert len(scan) > 50_000
 
