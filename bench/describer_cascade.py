@@ -111,7 +111,7 @@ def world_candidates(seed: int, args, rng: np.random.Generator) -> tuple[dict, l
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
                                  epilog=__doc__.split("\n\n", 1)[1])
-    ap.add_argument("--seeds", default="150-159", help="worlds (validation 100-199, held-out 200-299)")
+    ap.add_argument("--seeds", default="150-159", help="worlds (validation 100-199, held-out 200-399)")
     ap.add_argument("--sensor", default="hdl64")
     ap.add_argument("--radius", type=float, default=5.0, help="loop pairs: sensors at most this far apart [m]")
     ap.add_argument("--pairs", type=int, default=16, help="loop pairs per world")

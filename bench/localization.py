@@ -223,7 +223,7 @@ def areas(args) -> None:
 # ----------------------------------------------------------------------------------------- large
 def large(args) -> None:
     if args.seed not in EVALUATION_SEEDS and not args.allow_any_seed:
-        raise SystemExit("the >= 1 km2 benchmark reports on an evaluation world (seeds 200-299)")
+        raise SystemExit("the >= 1 km2 benchmark reports on an evaluation world (seeds 200-399)")
     t0 = time.perf_counter()
     cols, rows = (int(x) for x in args.grid.split("x"))
     world = scaled_town(args.seed, cols, rows)

@@ -5,7 +5,7 @@ loop-closure engine, PinNet + the engine, MapClosures.
         [--frames 600] [--weights W] [--no-register] [--methods scancontext,fpfh,pinnet,mapclosures]
 
 Data. Single-robot 64-beam sequences simulated from world seeds of the *evaluation* split
-(200-299; never trained or tuned on), town style, sensors alternating hdl64 / os1-64. The
+(200-399; never trained or tuned on), town style, sensors alternating hdl64 / os1-64. The
 first seeds from 200 up whose planned drive has at least ``--min-revisits`` (100) revisit
 queries (a frame j < i - 50 within 5 m) are taken -- chosen from the ground-truth drive alone,
 before any method runs, the way KITTI's loop sequences (00, 02, 05, 08) are. Sequences are
@@ -302,7 +302,7 @@ def main() -> None:
         agg[name] = {"status": "ok", "mean_f1max": float(np.mean([r["f1max"] for r in rows])),
                      "mean_ap": float(np.mean([r["ap"] for r in rows])),
                      "ms_per_scan": float(np.mean([r["ms_per_scan"] for r in rows]))}
-    report = {"protocol": {"exclude": EXCLUDE, "radius_m": 5.0, "split": "evaluation (world seeds 200-299)",
+    report = {"protocol": {"exclude": EXCLUDE, "radius_m": 5.0, "split": "evaluation (world seeds 200-399)",
                            "frames": args.frames, "register": not args.no_register, "threads": args.threads,
                            "register_top": args.register_top, "loop_radius": args.loop_radius,
                            "track_loops": args.track_loops, "track_prior": args.track_prior},

@@ -307,7 +307,7 @@ def main() -> None:
     ap.add_argument("--skip-verification", action="store_true")
     ap.add_argument("--blas-threads", default="1",
                     help="numpy BLAS threads (0: library default); pass as --blas-threads=N")
-    ap.add_argument("--eval-seeds", default="", help="also report verification on held-out worlds (200-299); "
+    ap.add_argument("--eval-seeds", default="", help="also report verification on held-out worlds (200-399); "
                     "evaluation only, never tuned on")
     ap.add_argument("--sensor", default="hdl64", help="sensor of the section-3 loop pairs (hdl64, vlp16, ...)")
     ap.add_argument("--radius", type=float, default=5.0, help="section-3 loop pairs: sensors at most this far "
@@ -315,7 +315,7 @@ def main() -> None:
     ap.add_argument("--random-yaw", action="store_true", help="turn each simulated source scan (sections 1 "
                     "and 3) by a random yaw (0-360 deg), so pairs span up to 180 deg")
     ap.add_argument("--compare-seeds", default="", help="worlds of the section-3 pairs (default: --seeds); "
-                    "held-out ones (200-299) for the acceptance figures")
+                    "held-out ones (200-399) for the acceptance figures")
     ap.add_argument("--only-compare", action="store_true", help="run section 3 alone")
     ap.add_argument("--pinnet", default=None, metavar="WEIGHTS", help="section 3: also PinNet with these "
                     "weights ('default': PinNet.load()'s) behind the same engine")

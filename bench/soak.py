@@ -325,7 +325,7 @@ def main() -> None:
     pr = sub.add_parser("prepare")
     pr.add_argument("--robots", type=int, default=10)
     pr.add_argument("--minutes", type=float, default=10.0)
-    pr.add_argument("--world-seed", type=int, default=230, help="an evaluation-split town (200-299)")
+    pr.add_argument("--world-seed", type=int, default=230, help="an evaluation-split town (200-399)")
     pr.add_argument("--sensor", default="vlp16")
     pr.add_argument("--keyframe-distance", type=float, default=3.0)
     pr.add_argument("--workers", type=int, default=2)

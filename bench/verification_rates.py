@@ -122,7 +122,7 @@ def main() -> None:
                                  epilog="\n\n".join(__doc__.split("\n\n")[1:2]))
     ap.add_argument("--describer", default="pinnet", choices=("pinnet", "fpfh"))
     ap.add_argument("--weights", default=None, help="PinNet weights (default: PinNet.load()'s)")
-    ap.add_argument("--seeds", default="200-229", help="held-out worlds (200-299; validation 100-199 also allowed)")
+    ap.add_argument("--seeds", default="200-229", help="held-out worlds (200-399; validation 100-199 also allowed)")
     ap.add_argument("--sensor", default="hdl64", help="simulated sensor (hdl64, vlp16, os1-64, ...)")
     ap.add_argument("--radius", type=float, default=5.0, help="loop pairs: sensors at most this far apart [m]")
     ap.add_argument("--pairs", type=int, default=10, help="loop, far and hard candidates per world (each)")
@@ -135,7 +135,7 @@ def main() -> None:
     args = ap.parse_args()
     seeds = parse_seeds(args.seeds)
     if any(s < 100 for s in seeds):
-        raise SystemExit("worlds 0-99 are training worlds; verify on validation (100-199) or held-out (200-299) ones")
+        raise SystemExit("worlds 0-99 are training worlds; verify on validation (100-199) or held-out (200-399) ones")
     from pinnet.batch.describers import make_describer
 
     describer = make_describer(args.describer, args.weights, args.threads)

@@ -91,7 +91,7 @@ def make_pairs(
                                        "apart (m)."),
 ) -> None:
     """Cast pairs of overlapping scans with ground-truth transforms from simulated worlds
-    (compact int16 npz; ~60-100 KB per scan). Evaluation worlds (seeds 200-299) are refused."""
+    (compact int16 npz; ~60-100 KB per scan). Evaluation worlds (seeds 200-399) are refused."""
     from pinnet.training.pairs import PairSetConfig, simulated_pair_set
     from pinnet.training.splits import TRAIN_SEEDS, VALIDATION_SEEDS
 

@@ -49,6 +49,15 @@ def test_training_validation_and_evaluation_seeds_are_disjoint():
     assert not set(TRAIN_SEEDS) & set(EVALUATION_SEEDS)
     assert not set(VALIDATION_SEEDS) & set(EVALUATION_SEEDS)
     assert split_of(7) == "train" and split_of(150) == "validation" and split_of(250) == "evaluation"
+    assert split_of(350) == "evaluation" and split_of(400) == "other"   # extended to 399 (splits.py)
+
+
+def test_the_codec_fit_refuses_every_evaluation_world():
+    from pinnet.training.drives import drive_scans
+
+    for seed in (200, 399):
+        with pytest.raises(ValueError, match="evaluation worlds"):
+            drive_scans([seed])
 
 
 def test_far_pair_sets_keep_only_pairs_in_the_distance_band():

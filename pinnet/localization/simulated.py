@@ -3,7 +3,7 @@ benchmark: a *map* drive (accumulated into a point-cloud map with its exact pose
 drives over the same route, in the other direction (the other lane) or the same direction
 with a lateral offset, at another time of day (parked cars and traffic differ).
 
-World seeds 100-199 are for tuning and 200-299 for the held-out evaluation
+World seeds 100-199 are for tuning and 200-399 for the held-out evaluation
 (:mod:`pinnet.training.splits`); the callers pick them.
 """
 

@@ -1,7 +1,7 @@
 """Scan pairs with exact ground truth from the procedural LiDAR simulator, for tuning,
 tests and benchmarks of registration and verification.
 
-World seeds 100-199 are for validation/tuning and 200-299 for held-out evaluation (the
+World seeds 100-199 are for validation/tuning and 200-399 for held-out evaluation (the
 project's rule); nothing here enforces it, the callers pick the seeds.
 
 Loop pairs ("true candidates") are two scans whose sensors lie within ``loop_radius`` (5 m,

@@ -2,7 +2,7 @@
 
 Run ``python -m pinnet.registration.tuning collect --seeds 100-139 --out val.npz`` to
 register loop pairs and wrong candidates of the validation worlds (seeds 100-199 only; the
-held-out worlds 200-299 are never tuned on), then ``... fit val.npz`` to print the fitted
+held-out worlds 200-399 are never tuned on), then ``... fit val.npz`` to print the fitted
 calibration constants, the chosen thresholds and the rates they give.
 
 Candidates per world (see :func:`collect_world`):

@@ -5,7 +5,7 @@ worlds, and the default :class:`~pinnet.retrieval.CompressionConfig` (384 keypoi
 The scans: one robot per world, every ``every``-th of ``frames`` frames, styles and sensors
 cycled like ``make-pairs`` (town / campus / industrial, hdl64 / os1-64 / vlp16). The same
 scans fit the codebooks of ``bench/wire_size.py``, so the bench's default row measures the
-shipped codec. Evaluation worlds (200-299) are refused; validation worlds are allowed but the
+shipped codec. Evaluation worlds (200-399) are refused; validation worlds are allowed but the
 shipped file uses training worlds only.
 """
 

@@ -3,7 +3,7 @@
 Styles and sensors are cycled over the worlds like ``make-pairs`` does (town / campus /
 industrial, hdl64 / os1-64 / vlp16), so "world k of a list" means the same thing for the wire
 codec (``pinnet fit-codec``) and for the benches that draw scans of training or validation
-worlds. Evaluation worlds (200-299) are refused.
+worlds. Evaluation worlds (200-399) are refused.
 """
 
 from __future__ import annotations

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 TRAIN_SEEDS = range(0, 100)
 VALIDATION_SEEDS = range(100, 200)
-EVALUATION_SEEDS = range(200, 300)
+# Extended from 200-299 on 2026-12-25, when every one of those had been used once for a
+# held-out measurement; 300-399 had never been used for anything (training, tuning, demos).
+EVALUATION_SEEDS = range(200, 400)
 # Sensors never used for training, kept for generalisation checks.
 HELD_OUT_SENSORS = ("hdl32", "livox-mid360")
 
