@@ -79,6 +79,27 @@ def test_describe_is_bit_for_bit_deterministic_and_seeded(net, cfg, scan):
     assert not np.array_equal(a.descriptors, other.descriptors)
 
 
+def test_a_keypoint_cap_keeps_the_keypoints_a_keyframe_cap_keeps_and_describes_only_them(cfg, scan):
+    full = PinNet.from_config(cfg.replace(max_keypoints=None), seed=0).describe(scan)
+    k = len(full) // 2
+    capped_net = PinNet.from_config(cfg.replace(max_keypoints=k), seed=0)
+    capped = capped_net.describe(scan)
+    kept = full.top(k)
+    assert len(capped) == k
+    assert np.array_equal(capped.keypoints, kept.keypoints) and np.array_equal(capped.scores, kept.scores)
+    np.testing.assert_allclose(np.linalg.norm(capped.descriptors, axis=1), 1.0, atol=1e-5)
+    # The transformer saw only the kept keypoints, so their descriptors change (context).
+    assert not np.allclose(capped.descriptors, kept.descriptors, atol=1e-4)
+    # A cap above the count changes nothing; training's forward never caps.
+    assert np.array_equal(PinNet.from_config(cfg.replace(max_keypoints=len(full)), seed=0).describe(scan).descriptors,
+                          full.descriptors)
+    assert len(capped_net(torch.from_numpy(crop_scan(scan, CROP)))) == len(full)
+    assert cfg.with_env({"PINNET_MAX_KEYPOINTS": "7"}).max_keypoints == 7
+    assert cfg.replace(max_keypoints=7).with_env({"PINNET_MAX_KEYPOINTS": "off"}).max_keypoints is None
+    with pytest.raises(ValueError, match="max_keypoints"):
+        cfg.replace(max_keypoints=0)
+
+
 def test_describe_reads_n_by_4_scans_and_ignores_points_beyond_the_crop(net, scan):
     base = net.describe(scan[:, :3])
     far = np.array([[CROP + 5.0, 0.0, 0.0, 0.2], [0.0, -CROP - 9.0, 1.0, 0.5], [np.nan, 0.0, 0.0, 0.0]], np.float32)
@@ -142,7 +163,7 @@ def test_load_without_weights_raises_a_helpful_file_not_found(tmp_path, monkeypa
 
 
 def test_checkpoint_round_trip_reproduces_the_network(net, cfg, scan, tmp_path, monkeypatch):
-    for var in ("PINNET_THREADS", "PINNET_CROP", "PINNET_FIRST_VOXEL", "PINNET_SCENE_SCALE"):
+    for var in ("PINNET_THREADS", "PINNET_CROP", "PINNET_FIRST_VOXEL", "PINNET_SCENE_SCALE", "PINNET_MAX_KEYPOINTS"):
         monkeypatch.delenv(var, raising=False)
     path = net.save(tmp_path / "w" / "pinnet-test.pt", note="test")
     ckpt = torch.load(path, weights_only=True)

@@ -64,8 +64,9 @@ def _load_pinnet(weights: str | PathLike[str] | None, radius: float):
         raise DescriberUnavailable(f"{exc}; pass another checkpoint with --weights, or use --describer fpfh") from None
     # Scene-scale normalisation stays off here: a query and a virtual scan of the map measure
     # different extents (the virtual scan ends at the submap radius), and a network trained at
-    # one scale does not forgive describing them at two.
-    net.cfg = net.cfg.replace(crop_radius=float(radius), scene_scale="off")
+    # one scale does not forgive describing them at two. No keypoint cap either: a submap holds
+    # more keypoints than one keyframe, and the map's windows are scored with all of them.
+    net.cfg = net.cfg.replace(crop_radius=float(radius), scene_scale="off", max_keypoints=None)
     return net, path
 
 
@@ -102,7 +103,7 @@ def describer_from_spec(spec: DescriberSpec, weights: str | PathLike[str] | None
             raise DescriberUnavailable(
                 f"{path} is not the checkpoint this map was built with (SHA-256 {digest[:12]}..., the map "
                 f"expects {spec.weights_sha256[:12]}...): pass that checkpoint with --weights, or rebuild the map")
-        # maps built before scene-scale normalisation existed were described without it
-        net.cfg = PinNetConfig.from_dict({"scene_scale": "off", **spec.config})
+        # maps built before scene-scale normalisation or the keypoint cap existed had neither
+        net.cfg = PinNetConfig.from_dict({"scene_scale": "off", "max_keypoints": None, **spec.config})
         return net
     raise DescriberUnavailable(f"this map was built with an unknown describer {spec.name!r}")

@@ -11,12 +11,14 @@ Presets (``PinNetConfig.preset(name)``):
            cores (bench/describe_speed.py: 86-103 ms median when the cores are not shared).
            First voxel 0.6 m (levels 0.6 / 1.2 / 2.4 / 4.8 m, ~8.1k / 3.0k / 978 / 351 points),
            channels 16 -> 32/64/128/256, K = 16-24 neighbours; keypoint module (k = 64) and
-           transformer (256-d, 4 heads, 3 layers) as in the paper.
+           transformer (256-d, 4 heads, 3 layers) as in the paper; at inference at most the 384
+           most salient keypoints go through the transformer (``max_keypoints``; paper: all).
 ``tiny``   for tests: 0.8 m first voxel, 8 -> 16..64 channels, k = 12, a 2-layer 32-d transformer.
 
 Environment overrides (read by :meth:`PinNetConfig.with_env`, never at import):
 ``PINNET_THREADS`` (torch threads used by ``describe``), ``PINNET_CROP`` (metres),
-``PINNET_FIRST_VOXEL`` (metres), ``PINNET_SCENE_SCALE`` (``auto``, ``off`` or a factor).
+``PINNET_FIRST_VOXEL`` (metres), ``PINNET_SCENE_SCALE`` (``auto``, ``off`` or a factor),
+``PINNET_MAX_KEYPOINTS`` (a count, or ``off`` for all).
 """
 
 from __future__ import annotations
@@ -70,6 +72,12 @@ class PinNetConfig:
     random_dilation: bool = True         # training: 2k nearest, then k at random (RSKDD-Net)
     keypoint_hidden: tuple[int, ...] = (32, 32)  # shared MLP on the (d-tilde + 4) group features
     keypoint_dim: int = 256              # width of the keypoint feature f-bar
+    # Inference only: keep the max_keypoints most salient keypoints before the transformer
+    # (None keeps all). Its attention is quadratic in them, and a keyframe keeps no more anyway
+    # (the wire codec's saliency cap, 384): 0.75-0.9x the describe time of dense campus scans
+    # (bench/keypoint_cap.py), the same verdicts on validation worlds (docs/BENCHMARKS.md,
+    # "A keypoint cap before the transformer"). Training always sees every keypoint.
+    max_keypoints: int | None = 384
 
     # --- plane-based geometric transformer (Sec. III-C, GeoTransformer) ----------------------
     plane_embeddings: bool = True        # ablation (Table III): False keeps Euclidean + angular
@@ -123,6 +131,8 @@ class PinNetConfig:
             raise ValueError("scene_extent > 0, scene_extent_crop > 0 and 0 < min_scene_scale <= 1 required")
         if not 0 < self.table_step <= 1.0:
             raise ValueError("table_step must be in (0, 1] rad")
+        if self.max_keypoints is not None and self.max_keypoints < 1:
+            raise ValueError(f"max_keypoints must be None or >= 1, got {self.max_keypoints}")
         for c in (*self.level_dims, self.init_dim, self.dense_dim):
             if c % self.norm_groups:
                 raise ValueError(f"channel width {c} is not a multiple of norm_groups={self.norm_groups}")
@@ -167,13 +177,14 @@ class PinNetConfig:
 
     def with_env(self, environ: dict[str, str] | None = None) -> PinNetConfig:
         """Copy with ``PINNET_THREADS`` / ``PINNET_CROP`` / ``PINNET_FIRST_VOXEL`` /
-        ``PINNET_SCENE_SCALE`` applied."""
+        ``PINNET_SCENE_SCALE`` / ``PINNET_MAX_KEYPOINTS`` applied."""
         env = os.environ if environ is None else environ
         readers = {
             "PINNET_THREADS": ("num_threads", int),
             "PINNET_CROP": ("crop_radius", lambda v: None if v in ("none", "0", "off") else float(v)),
             "PINNET_FIRST_VOXEL": ("first_voxel", float),
             "PINNET_SCENE_SCALE": ("scene_scale", lambda v: v if v in ("auto", "off") else float(v)),
+            "PINNET_MAX_KEYPOINTS": ("max_keypoints", lambda v: None if v in ("none", "0", "off") else int(v)),
         }
         changes: dict[str, Any] = {}
         for var, (name, read) in readers.items():
@@ -199,6 +210,7 @@ def _paper() -> PinNetConfig:
         norm_groups=32,
         keypoint_k=64,
         keypoint_hidden=(128, 128),
+        max_keypoints=None,   # the paper describes every keypoint
         num_threads=2,
     )
 

@@ -114,6 +114,13 @@ def crop_scan(points: np.ndarray, crop_radius: float | None, min_range: float = 
     return xyz if keep.all() else np.ascontiguousarray(xyz[keep])
 
 
+def most_salient(sigmas: Tensor, k: int) -> Tensor:
+    """Indices (ascending) of the k keypoints of highest saliency 1 / sigma: the rule of
+    ``Description.top``, so capping here keeps the keypoints a keyframe's cap would keep."""
+    order = torch.sort(-(1.0 / sigmas.detach()), stable=True).indices[:k]
+    return torch.sort(order).values
+
+
 @contextlib.contextmanager
 def _torch_threads(n: int | None) -> Iterator[None]:
     old = torch.get_num_threads()
@@ -162,11 +169,14 @@ class PinNet(nn.Module):
         viewpoint: Sequence[float] | Tensor | None = (0.0, 0.0, 0.0),
         generator: torch.Generator | None = None,
         keep_pyramid: bool = False,
+        max_keypoints: int | None = None,
     ) -> PinNetOutput:
         """One scan (N, 3) float tensor in the sensor frame -> :class:`PinNetOutput`.
 
         ``viewpoint`` orients the keypoint normals (the sensor; None for n_z >= 0);
-        ``generator`` drives the random dilation while training.
+        ``generator`` drives the random dilation while training; ``max_keypoints`` keeps only
+        that many of the most salient keypoints for the transformer (``describe`` passes
+        ``cfg.max_keypoints``; training keeps all).
         """
         if points.ndim != 2 or points.shape[1] != 3:
             raise ValueError(f"points must be (N, 3), got {tuple(points.shape)}")
@@ -193,6 +203,11 @@ class PinNet(nn.Module):
         else:  # ablation "w/o keypoint detection": the voxel points P-hat and F-hat directly
             keypoints, features = bb.sparse_points, bb.sparse_features
         sigmas = self.saliency(features)
+        if max_keypoints is not None and len(sigmas) > max_keypoints:
+            keep = most_salient(sigmas, max_keypoints)
+            keypoints, features, sigmas = keypoints[keep], features[keep], sigmas[keep]
+            if weights is not None and groups is not None:
+                weights, groups = weights[keep], groups[keep]
         t3 = clock()
         timings["keypoints"] = (t3 - t2) * 1e3
         shape = local_covariances(keypoints.detach(), pyr.trees[0], k=cfg.covariance_k, viewpoint=viewpoint)
@@ -269,7 +284,7 @@ class PinNet(nn.Module):
                 pre = (time.perf_counter() - t) * 1e3
                 if len(xyz) == 0:
                     raise ValueError("no points left to describe after cropping")
-                out = self(xyz.to(self.device)).in_metres(scale)
+                out = self(xyz.to(self.device), max_keypoints=self.cfg.max_keypoints).in_metres(scale)
             out.timings_ms = {"preprocess": pre, **out.timings_ms, "total": pre + out.timings_ms["total"]}
             return out
         finally:
