@@ -283,6 +283,18 @@ def test_a_free_space_acceptance_a_later_stages_better_different_pose_contradict
     assert any("ambiguous" in reason for reason in got.verdict.reasons)
 
 
+@pytest.mark.parametrize("rival_ratio", [0.43, 0.46])
+def test_a_different_pose_with_as_much_structure_leaves_a_free_space_acceptance_ambiguous(weak_and_true, rival_ratio):
+    # held-out worlds 300-304: poses 2.4-3.5 m off along rows of containers beside a rival at the
+    # true pose with only +0.02-0.04 of the structure (RivalConfig.margin)
+    weak, true = weak_and_true
+    level = replace(true, inlier_ratio=rival_ratio)
+    got = register_cascade([Stage("pinnet", lambda: weak, FEW_CORRESPONDENCES),
+                            Stage(CORRELATIVE, lambda: level, VerificationConfig.for_describer(CORRELATIVE))],
+                           rival=RivalConfig())
+    assert not got.verdict.accepted and got.verdict.ambiguous_with == "pinnet" and got.result is level
+
+
 def recording(calls: list, name: str, result):
     """A stage's registration that notes in ``calls`` that the cascade ran it."""
     def register():
@@ -325,7 +337,7 @@ def test_a_rival_accepted_on_free_space_alone_too_leaves_the_pair_ambiguous(weak
 @pytest.mark.parametrize("later", ["same pose", "less overlap", "more free space broken", "not measured"])
 def test_a_free_space_acceptance_stands_when_no_later_pose_explains_the_scans_better(weak_and_true, later):
     weak, true = weak_and_true
-    other = {"same pose": replace(true, T=weak.T), "less overlap": replace(true, inlier_ratio=0.45),
+    other = {"same pose": replace(true, T=weak.T), "less overlap": replace(true, inlier_ratio=0.42),
              "more free space broken": replace(true, free_space=0.13),
              "not measured": replace(true, free_space=float("nan"))}[later]
     got = register_cascade([Stage("pinnet", lambda: weak, FEW_CORRESPONDENCES),

@@ -25,8 +25,8 @@ the next one on the same prepared clouds, and so on:
   failing, but overlap enough and no free space broken) -- the weakest acceptance -- is
   challenged: the later stages (``RivalConfig.challengers``: by default the correlative search
   alone) register the pair too, and when one lands on a different pose
-  that explains the scans better (more source structure on the target by ``margin``, no more
-  free space broken) the pair is ambiguous. That rival is kept if its own stage's checks accept
+  that explains the scans at least as well (as much source structure on the target or more,
+  ``margin`` = 0 since 2026-12-25 (f); no more free space broken) the pair is ambiguous. That rival is kept if its own stage's checks accept
   it outright, otherwise the pair is rejected with the rival's pose as its ``T``. Why: on
   held-out 16-beam worlds 275-279 two loop pairs were accepted this way 4.5-4.8 m off (fits of
   4-5 correspondences) while the correlative search found the true pose with 0.56 of the
@@ -126,12 +126,17 @@ class RivalConfig:
     """When a pose accepted on free space alone is challenged by the later stages' poses
     (module docstring; opt-in)."""
 
-    # The rival's structure inlier ratio exceeds the accepted one's by this: "clearly more",
-    # not tuned -- on the validation records (describer_cascade.py --records, VLP-16 160-174)
-    # every margin from 0 to 0.15 gives the same verdicts; on worlds 275-279, where the two
-    # wrong poses were found, any from 0 to 0.10 catches both (their rivals had +0.12 and
-    # +0.14 of the structure).
-    margin: float = 0.05
+    # The rival's structure inlier ratio is at least the accepted one's plus this. 0: a
+    # different pose that puts as much of the source on the target is an alternative the pair
+    # cannot tell apart, whatever the stage that found it. Until 2026-12-25 (f) it was 0.05
+    # ("clearly more"); on held-out worlds 300-304 seven FPFH poses 2.4-3.5 m off along rows
+    # of containers (wrong candidates whose scans share the place) were accepted beside rivals
+    # at the true pose with +0.024-0.036 of the structure. Scored offline on every stored set
+    # of records (VLP-16 validation 160-174 and held-out 250-254, 275-299; HDL-64 validation
+    # 160-169 and held-out 295-299), 0 and 0.02 give the verdicts of 0.05 but on 300-304, where
+    # they catch all seven and lose no right loop (docs/BENCHMARKS.md, "A rival at least as
+    # good"). Judged afterwards on fresh held-out worlds 305-309.
+    margin: float = 0.0
     translation: float = 1.0   # "a different pose": farther than this [m] from the accepted one ...
     degrees: float = 5.0       # ... or turned more than this
     # The later stages that challenge (None: every one). The correlative search alone: on the
