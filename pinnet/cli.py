@@ -240,7 +240,8 @@ def describe(
     threads: int = typer.Option(2, "--threads", min=1, help="Threads for the describer."),
 ) -> None:
     """Describe one scan file SCAN (.bin, .pcd or .ply): keypoints with local descriptors, saliency
-    scores, normals and covariances, written to an .npz."""
+    scores, normals and covariances, written to an .npz. PinNet keeps at most the 384 most salient
+    keypoints (PINNET_MAX_KEYPOINTS=off keeps all)."""
     _single_threaded_blas()
     from pinnet.batch.describe import describe_file
     from pinnet.batch.describers import DescriberUnavailable, make_describer
