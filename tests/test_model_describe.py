@@ -94,6 +94,9 @@ def test_a_keypoint_cap_keeps_the_keypoints_a_keyframe_cap_keeps_and_describes_o
     assert np.array_equal(PinNet.from_config(cfg.replace(max_keypoints=len(full)), seed=0).describe(scan).descriptors,
                           full.descriptors)
     assert len(capped_net(torch.from_numpy(crop_scan(scan, CROP)))) == len(full)
+    out = capped_net.eval().describe_output(scan)
+    for rows in (out.sparse_points, out.sparse_features, out.keypoint_weights, out.keypoint_groups, out.sigmas):
+        assert len(rows) == k
     assert cfg.with_env({"PINNET_MAX_KEYPOINTS": "7"}).max_keypoints == 7
     assert cfg.replace(max_keypoints=7).with_env({"PINNET_MAX_KEYPOINTS": "off"}).max_keypoints is None
     with pytest.raises(ValueError, match="max_keypoints"):

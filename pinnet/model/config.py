@@ -74,7 +74,7 @@ class PinNetConfig:
     keypoint_dim: int = 256              # width of the keypoint feature f-bar
     # Inference only: keep the max_keypoints most salient keypoints before the transformer
     # (None keeps all). Its attention is quadratic in them, and a keyframe keeps no more anyway
-    # (the wire codec's saliency cap, 384): 0.75-0.9x the describe time of dense campus scans
+    # (the wire codec's saliency cap, 384): 0.79-0.93x the describe time of dense campus scans
     # (bench/keypoint_cap.py), the same verdicts on validation worlds (docs/BENCHMARKS.md,
     # "A keypoint cap before the transformer"). Training always sees every keypoint.
     max_keypoints: int | None = 384

@@ -203,9 +203,11 @@ class PinNet(nn.Module):
         else:  # ablation "w/o keypoint detection": the voxel points P-hat and F-hat directly
             keypoints, features = bb.sparse_points, bb.sparse_features
         sigmas = self.saliency(features)
+        sparse_points, sparse_features = bb.sparse_points, bb.sparse_features
         if max_keypoints is not None and len(sigmas) > max_keypoints:
-            keep = most_salient(sigmas, max_keypoints)
+            keep = most_salient(sigmas, max_keypoints)   # the sparse points too: one row per keypoint
             keypoints, features, sigmas = keypoints[keep], features[keep], sigmas[keep]
+            sparse_points, sparse_features = sparse_points[keep], sparse_features[keep]
             if weights is not None and groups is not None:
                 weights, groups = weights[keep], groups[keep]
         t3 = clock()
@@ -231,8 +233,8 @@ class PinNet(nn.Module):
             covariances=shape.covariances,
             dense_points=bb.dense_points,
             dense_features=bb.dense_features,
-            sparse_points=bb.sparse_points,
-            sparse_features=bb.sparse_features,
+            sparse_points=sparse_points,
+            sparse_features=sparse_features,
             keypoint_features=features,
             keypoint_weights=weights,
             keypoint_groups=groups,
