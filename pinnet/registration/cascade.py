@@ -26,9 +26,9 @@ the next one on the same prepared clouds, and so on:
   challenged: the later stages (``RivalConfig.challengers``: by default the correlative search
   alone) register the pair too, and when one lands on a different pose
   that explains the scans at least as well (as much source structure on the target or more,
-  ``margin`` = 0 since 2026-12-25 (f); no more free space broken) the pair is ambiguous. That rival is kept if its own stage's checks accept
-  it outright, otherwise the pair is rejected with the rival's pose as its ``T``. Why: on
-  held-out 16-beam worlds 275-279 two loop pairs were accepted this way 4.5-4.8 m off (fits of
+  ``margin`` = 0 since 2026-12-25 (f); no more free space broken) the pair is ambiguous. That
+  rival is kept if its own stage's checks accept it outright, otherwise the pair is rejected
+  with the rival's pose as its ``T``. Why: on held-out 16-beam worlds 275-279 two loop pairs were accepted this way 4.5-4.8 m off (fits of
   4-5 correspondences) while the correlative search found the true pose with 0.56 of the
   structure on the target against 0.43. It costs: about half of the 16-beam loops are
   accepted on free space alone, and each then also pays the correlative search (1.5x the
@@ -135,7 +135,8 @@ class RivalConfig:
     # of records (VLP-16 validation 160-174 and held-out 250-254, 275-299; HDL-64 validation
     # 160-169 and held-out 295-299), 0 and 0.02 give the verdicts of 0.05 but on 300-304, where
     # they catch all seven and lose no right loop (docs/BENCHMARKS.md, "A rival at least as
-    # good"). Judged afterwards on fresh held-out worlds 305-309.
+    # good"). Judged afterwards on fresh held-out worlds 305-309: 95.8 % of the
+    # 16-beam loops kept, no wrong pose.
     margin: float = 0.0
     translation: float = 1.0   # "a different pose": farther than this [m] from the accepted one ...
     degrees: float = 5.0       # ... or turned more than this
