@@ -30,10 +30,11 @@ the next one on the same prepared clouds, and so on:
   rival is kept if its own stage's checks accept it outright, otherwise the pair is rejected
   with the rival's pose as its ``T``. Why: on held-out 16-beam worlds 275-279 two loop pairs
   were accepted this way 4.5-4.8 m off (fits of 4-5 correspondences) while the correlative
-  search found the true pose with 0.56 of the structure on the target against 0.43. It costs: about half of the 16-beam loops are
-  accepted on free space alone, and each then also pays the correlative search (1.5x the
-  median time per 16-beam candidate on held-out worlds 285-289; docs/BENCHMARKS.md, "A rival
-  pose", "The challenge by the correlative search alone");
+  search found the true pose with 0.56 of the structure on the target against 0.43. It costs:
+  about half of the 16-beam loops are accepted on free space alone, and each then also pays
+  the correlative search (1.5x the median time per 16-beam candidate on held-out worlds
+  285-289; docs/BENCHMARKS.md, "A rival pose", "The challenge by the correlative search
+  alone");
 * when none is accepted, the better of the rejected ones (:func:`pipeline.better_of`: one
   consistent with free space before one contradicting it; then the same pose -> more
   consistent correspondences, otherwise more source structure on the target), so a caller
